@@ -1,0 +1,160 @@
+"""Command line: ``jaxflow simulate``.
+
+Errors in the input end the program with exit code 2 and one line naming the parameter, its value
+and the valid range; no output file is written unless the whole run succeeded (files are written
+to a temporary name and renamed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+
+PROFILE_CHOICES = ("linear", "exponential", "bagnold")
+RHEOLOGY_CHOICES = ("inviscid", "constant", "mu-i")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit code 2, no usage dump
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _times(text):
+    try:
+        return tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--snapshots = {text!r} must be comma-separated times in seconds") from None
+
+
+def build_parser():
+    parser = _Parser(prog="jaxflow", description="Static/flowing free-interface model "
+                     "(Lusso, Bouchut, Ern, Mangeney 2017).")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    s = sub.add_parser("simulate", help="forward simulation of one scene")
+    s.add_argument("--theta", type=float, default=22.0, help="slope angle [deg] (22)")
+    s.add_argument("--delta", type=float, default=26.0, help="friction angle [deg] (26)")
+    s.add_argument("--h", type=float, default=0.02, help="layer thickness [m] (0.02)")
+    s.add_argument("--b0", type=float, default=0.005, help="initial static layer [m] (0.005)")
+    s.add_argument("--profile", choices=PROFILE_CHOICES, default="linear",
+                   help="initial velocity profile, section 3.2 (linear)")
+    s.add_argument("--rheology", choices=RHEOLOGY_CHOICES, default="constant", help="(constant)")
+    s.add_argument("--nu", type=float, default=5e-5, help="kinematic viscosity [m^2/s] (5e-5)")
+    s.add_argument("--mu2-deg", type=float, default=28.0,
+                   help="mu(I) large-I friction angle [deg] (28); mu-i rheology only")
+    s.add_argument("--scheme", choices=("auto", "analytic", "projection", "moving-interface"),
+                   default="auto", help="(auto: exact for inviscid, projection otherwise)")
+    s.add_argument("--nz", type=int, default=200, help="number of cells (200)")
+    s.add_argument("--t-end", type=float, default=None,
+                   help="end time [s] (default: until the layer stops, at most 100 s)")
+    s.add_argument("--snapshots", type=_times, default=None,
+                   help="times [s] of U(Z) profiles, e.g. 0,0.5,1 (default: 0, 1/4, 1/2, 3/4 of "
+                        "the run)")
+    s.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    s.add_argument("--courant", type=float, default=0.9,
+                   help="2 nu dt / dZ^2, in (0, 1] (0.9), eq. (30)")
+    s.add_argument("--record-every", type=int, default=1,
+                   help="record b every this many steps (1)")
+    s.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    s.add_argument("--plot", metavar="PATH", help="write b(t) and U(Z) as a PNG")
+    s.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    return parser
+
+
+def scene_from_args(args):
+    import jaxflow as jf
+    from jaxflow import validation
+
+    validation.check_range("theta", args.theta, 0.0, 90.0, low_open=True, high_open=True,
+                           unit="deg")
+    validation.check_range("delta", args.delta, 0.0, 90.0, low_open=True, high_open=True,
+                           unit="deg")
+    validation.check_range("mu2-deg", args.mu2_deg, 0.0, 90.0, low_open=True, high_open=True,
+                           unit="deg")
+    validation.check_range("nu", args.nu, 0.0, unit="m^2/s")
+    if args.rheology == "mu-i":
+        raise ValueError("rheology = 'mu-i' is not available yet (planned: section 4.5)")
+    profile = {"linear": jf.LinearProfile, "exponential": jf.ExponentialProfile,
+               "bagnold": jf.BagnoldProfile}[args.profile]()
+    rheology = jf.Inviscid() if args.rheology == "inviscid" else jf.ConstantViscosity(args.nu)
+    return jf.Scene.from_degrees(args.theta, args.delta, h=args.h, b0=args.b0, profile=profile,
+                                 rheology=rheology)
+
+
+def _atomic_write(path, write):
+    """Call write(tmp_path), then rename onto ``path``; nothing is left behind on failure."""
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".jaxflow-", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        return tmp
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def run_simulate(args, log):
+    import jax
+
+    import jaxflow as jf
+    from jaxflow.plotting import plot_solution
+
+    scene = scene_from_args(args)
+    plan = jf.plan(scene, scheme=args.scheme, nz=args.nz, t_end=args.t_end,
+                   snapshots=args.snapshots, courant=args.courant, record_every=args.record_every,
+                   dtype=args.dtype)
+    log(f"jaxflow: {plan.reason}; nz = {plan.nz}, {plan.n_steps} steps of {plan.dt:.3g} s "
+        f"to t = {plan.t_end:.4g} s")
+    start = time.perf_counter()
+    sol = jax.block_until_ready(jf.simulate(scene, plan=plan))
+    wall = time.perf_counter() - start
+    t_stop = float(sol.t_stop)
+    log(f"jaxflow: done in {wall:.3g} s (including compilation); t_stop = "
+        + (f"{t_stop:.4g} s" if math.isfinite(t_stop) else "not stopped") +
+        f", b_min = {float(sol.b_min):.4g} m at t_c = {float(sol.t_c):.4g} s")
+    record = {"scheme": sol.scheme, "scene": scene.to_dict(), **sol.to_dict(), "wall_time_s": wall}
+    record["scene"]["rheology"]["mu2_deg"] = args.mu2_deg if args.rheology == "mu-i" else None
+    record["units"] = {"t": "s", "b": "m", "Z": "m", "U": "m/s", "t_stop": "s", "t_c": "s",
+                       "b_min": "m", "angles": "deg", "nu": "m^2/s", "wall_time_s": "s"}
+    pending = []
+    try:
+        if args.json:
+            def dump(tmp):
+                with open(tmp, "w") as f:
+                    json.dump(record, f, indent=1)
+            pending.append((_atomic_write(args.json, dump), args.json))
+        if args.plot:
+            title = (f"theta = {args.theta:g} deg, delta = {args.delta:g} deg, {args.profile}, "
+                     f"{scene.rheology.name}" + (f" nu = {args.nu:g} m^2/s"
+                                                 if args.rheology == "constant" else ""))
+            pending.append((_atomic_write(args.plot, lambda tmp: plot_solution(sol, tmp, title)),
+                            args.plot))
+    except BaseException:
+        for tmp, _ in pending:
+            os.unlink(tmp)
+        raise
+    for tmp, final in pending:
+        os.replace(tmp, final)
+        log(f"jaxflow: wrote {final}")
+    return 0
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
+    try:
+        return run_simulate(args, log)
+    except ValueError as err:
+        print(f"jaxflow {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

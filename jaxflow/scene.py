@@ -1,0 +1,134 @@
+"""What is modelled: a uniform layer on a slope, its static part, initial profile and rheology.
+
+A :class:`Scene` is an immutable pytree. Its numeric fields (angles, lengths, profile and rheology
+coefficients) are leaves, so ``jax.grad`` with respect to a scene returns a scene of derivatives.
+Angles are stored in radians; :meth:`Scene.from_degrees` converts once, at the edge.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax.numpy as jnp
+
+from jaxflow import validation
+from jaxflow._pytree import pytree_dataclass
+from jaxflow.profiles import (
+    BagnoldProfile,
+    ExponentialProfile,
+    LinearProfile,
+    surface_velocity,
+)
+from jaxflow.rheology import ConstantViscosity, Inviscid
+
+GRAVITY = 9.81  # m/s^2, the value used in the paper
+
+#: Defaults of eq. (18) and section 3.2.
+DEFAULTS = dict(theta_deg=22.0, delta_deg=26.0, h=0.02, b0=0.005)
+
+
+def source_term(theta, delta, g=GRAVITY):
+    """S = g cos(theta) (tan(delta) - tan(theta)) [m/s^2], eq. (14) (= eq. (10) with mu_s = tan delta).
+
+    theta: slope angle [rad]; delta: friction angle [rad]; g: gravity [m/s^2].
+    S > 0 means friction wins over gravity and the layer decelerates.
+    """
+    return g * jnp.cos(theta) * (jnp.tan(delta) - jnp.tan(theta))
+
+
+@pytree_dataclass
+class Scene:
+    """A simple-shear configuration (section 2.3, Figure 4).
+
+    theta: slope angle [rad]; delta: friction angle [rad], mu_s = tan(delta);
+    h: layer thickness [m]; b0: initial thickness of the static layer [m], 0 <= b0 < h;
+    profile: initial velocity profile (:mod:`jaxflow.profiles`);
+    rheology: :class:`~jaxflow.rheology.Inviscid` or :class:`~jaxflow.rheology.ConstantViscosity`;
+    g: gravitational acceleration [m/s^2].
+    """
+
+    theta: float
+    delta: float
+    h: float = DEFAULTS["h"]
+    b0: float = DEFAULTS["b0"]
+    profile: object = dataclasses.field(default_factory=LinearProfile)
+    rheology: object = dataclasses.field(default_factory=ConstantViscosity)
+    g: float = GRAVITY
+
+    @classmethod
+    def from_degrees(cls, theta_deg=DEFAULTS["theta_deg"], delta_deg=DEFAULTS["delta_deg"],
+                     **kwargs) -> Scene:
+        """Build a scene with the angles given in degrees (the paper's defaults otherwise)."""
+        return cls(theta=math.radians(theta_deg), delta=math.radians(delta_deg), **kwargs)
+
+    def replace(self, **changes) -> Scene:
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def source_term(self):
+        """S [m/s^2], eq. (14)."""
+        return source_term(self.theta, self.delta, self.g)
+
+    @property
+    def mu_s(self):
+        """Static friction coefficient tan(delta)."""
+        return jnp.tan(self.delta)
+
+    def initial_velocity(self, Z):
+        """U^0(Z) [m/s] at heights Z [m] (section 3.2)."""
+        return self.profile.velocity(Z, self.b0, self.h)
+
+    @property
+    def surface_velocity(self):
+        """U^0(h) [m/s]."""
+        return surface_velocity(self.profile, self.b0, self.h)
+
+    def to_dict(self) -> dict:
+        """The scene's inputs in file units (angles in degrees, the rest SI)."""
+        out = {
+            "theta_deg": math.degrees(float(self.theta)),
+            "delta_deg": math.degrees(float(self.delta)),
+            "h": float(self.h),
+            "b0": float(self.b0),
+            "g": float(self.g),
+            "profile": {"kind": self.profile.name, **_numbers(self.profile)},
+            "rheology": {"kind": self.rheology.name, **_numbers(self.rheology)},
+            "source_term": float(self.source_term),
+        }
+        return out
+
+
+def _numbers(obj) -> dict:
+    return {f.name: float(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+
+
+def validate(scene: Scene) -> Scene:
+    """Check every input of a scene with concrete values; raise ValueError naming the first bad one.
+
+    Scenes holding tracers (inside ``jit`` or ``grad``) are returned unchecked.
+    """
+    leaves = [scene.theta, scene.delta, scene.h, scene.b0, scene.g]
+    if not all(validation.is_concrete(x) for x in leaves):
+        return scene
+    theta = validation.check_range("theta", math.degrees(float(scene.theta)), 0.0, 90.0,
+                                   low_open=True, high_open=True, unit="deg")
+    delta = validation.check_range("delta", math.degrees(float(scene.delta)), 0.0, 90.0,
+                                   low_open=True, high_open=True, unit="deg")
+    h = validation.check_range("h", scene.h, 0.0, low_open=True, unit="m")
+    validation.check_range("b0", scene.b0, 0.0, h, high_open=True, unit="m")
+    validation.check_range("g", scene.g, 0.0, low_open=True, unit="m/s^2")
+    if theta >= delta:
+        raise ValueError(
+            f"theta = {theta:g} deg must be below delta = {delta:g} deg: a static layer needs "
+            "theta < delta (eq. 11); theta >= delta is not available yet"
+        )
+    if not isinstance(scene.profile, (LinearProfile, ExponentialProfile, BagnoldProfile)):
+        raise ValueError(f"profile = {scene.profile!r} is not a jaxflow profile")
+    for name, value in _numbers(scene.profile).items():
+        validation.check_range(name, value, 0.0, low_open=True)
+    if isinstance(scene.rheology, ConstantViscosity):
+        validation.check_range("nu", scene.rheology.nu, 0.0, unit="m^2/s")
+    elif not isinstance(scene.rheology, Inviscid):
+        raise ValueError(f"rheology = {scene.rheology!r} is not a jaxflow rheology")
+    return scene

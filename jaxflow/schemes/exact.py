@@ -1,0 +1,35 @@
+"""The exact inviscid solution (eqs. 15-17) sampled on a plan's record times and grid."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from jaxflow import analytic
+from jaxflow.observables import cell_centres
+from jaxflow.solution import Solution
+
+
+@functools.partial(jax.jit, static_argnames="plan")
+def solve(scene, plan):
+    """Exact solution; differentiable with respect to every scene leaf. Cost O(R + K nz)."""
+    dtype = jnp.dtype(plan.dtype)
+    t = jnp.arange(plan.n_records + 1, dtype=dtype) * (plan.dt * plan.record_every)
+    Z = cell_centres(scene.h, plan.nz, dtype)
+    ts = jnp.asarray(plan.snapshot_times, dtype=dtype)
+    t_stop = analytic.stopping_time(scene)
+    t_stop = jnp.where(t_stop <= plan.t_end, t_stop, jnp.inf)
+    return Solution(
+        t=t,
+        b=analytic.interface(scene, t),
+        t_stop=t_stop,
+        t_c=jnp.zeros((), dtype),  # with nu = 0 the interface never drops (eq. 9): b_min = b0
+        b_min=jnp.asarray(scene.b0, dtype),
+        Z=Z,
+        snapshot_times=ts,
+        U=analytic.velocity(scene, ts[:, None], Z[None, :]),
+        courant=jnp.zeros((), dtype),
+        plan=plan,
+    )

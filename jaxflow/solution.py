@@ -1,0 +1,62 @@
+"""The result of a simulation: a pytree of arrays plus the static plan that produced it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from jaxflow._pytree import pytree_dataclass, static
+from jaxflow.timegrid import Plan
+
+
+@pytree_dataclass
+class Solution:
+    """Observables of one run (SI units).
+
+    t: record times [s], shape (R+1,), starting at 0; b: interface position at t [m] (eq. 32 for
+    the projection scheme, eq. 16 for the exact one); t_stop: first time the whole layer is at rest,
+    located within its step [s], +inf if it has not stopped by the end; t_c, b_min: time [s] and
+    value [m] of the lowest interface; Z: cell centres [m], shape (nz,); snapshot_times [s], shape
+    (K,); U: velocity profiles at snapshot_times [m/s], shape (K, nz), linearly interpolated between
+    steps; courant: achieved 2 nu_max dt / dZ^2 (must be <= 1 for the explicit scheme to be stable).
+    plan: the static settings (:class:`~jaxflow.timegrid.Plan`).
+    """
+
+    t: object
+    b: object
+    t_stop: object
+    t_c: object
+    b_min: object
+    Z: object
+    snapshot_times: object
+    U: object
+    courant: object
+    plan: Plan = static()
+
+    @property
+    def scheme(self) -> str:
+        return self.plan.scheme
+
+    def to_dict(self) -> dict:
+        """JSON-ready dictionary (lists and floats; a missing stop is None)."""
+        t_stop = float(self.t_stop)
+        return {
+            "scheme": self.plan.scheme,
+            "reason": self.plan.reason,
+            "t": np.asarray(self.t, dtype=float).tolist(),
+            "b": np.asarray(self.b, dtype=float).tolist(),
+            "t_stop": t_stop if math.isfinite(t_stop) else None,
+            "t_c": float(self.t_c),
+            "b_min": float(self.b_min),
+            "profiles": [
+                {"t": float(ts), "Z": np.asarray(self.Z, dtype=float).tolist(),
+                 "U": np.asarray(u, dtype=float).tolist()}
+                for ts, u in zip(np.asarray(self.snapshot_times), np.asarray(self.U))
+            ],
+            "numerics": {
+                "nz": self.plan.nz, "n_steps": self.plan.n_steps, "dt": self.plan.dt,
+                "t_end": self.plan.t_end, "record_every": self.plan.record_every,
+                "courant": float(self.courant), "dtype": self.plan.dtype,
+            },
+        }

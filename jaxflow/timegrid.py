@@ -1,0 +1,128 @@
+"""Solver settings and the static time grid.
+
+``lax.scan`` needs its length at trace time, while the CFL step of eq. (30) depends on the viscosity,
+a traced parameter. jaxflow resolves this by *planning*: :func:`plan` reads the concrete scene once,
+before any tracing, and fixes the number of steps N and the step dt = t_end / N with
+2 nu_max dt / dZ^2 = courant <= 1. The resulting :class:`Plan` is hashable and is a static
+argument of the jitted solvers. Derivatives are therefore derivatives of the discrete solution
+on a fixed time grid: when a parameter moves away from the planned value the grid does not follow,
+and the achieved Courant number is reported in the solution (``Solution.courant``) so a caller can
+see when it exceeds 1. To differentiate, plan once and pass ``plan=`` to ``simulate``.
+
+The run length defaults to the first time at which the layer is known to be at rest: the maximum
+principle gives max_Z U(t) <= U^0(h) - S t for any nu >= 0 (the diffusion term of eq. (3) is <= 0 at
+a maximum, and the discrete scheme (29) under (30) inherits it), so t_stop(nu) <= t_stop(0) =
+U^0(h)/S (eq. 17). The default end time is that bound plus 1% (and two steps), capped at
+``MAX_TIME``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from jaxflow import analytic, validation
+from jaxflow.rheology import ConstantViscosity, Inviscid
+
+MAX_TIME = 100.0  # s: longest default run (a layer that has not stopped by then reports t_stop null)
+MIN_STEPS = 400  # time steps at least, so that b(t) is resolved even when the CFL step is large
+ANALYTIC_RECORDS = 1000  # samples of the exact b(t)
+SCHEMES = ("auto", "analytic", "projection", "moving-interface")
+DTYPES = ("float64", "float32")
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """Static solver settings (hashable; a static argument under ``jax.jit``).
+
+    scheme: the scheme that runs ("analytic" or "projection"); reason: why it was chosen;
+    nz: number of cells, dZ = h / nz; n_steps: time steps N; dt: time step [s];
+    record_every: the interface is recorded every this many steps; snapshot_times: times [s] of
+    the U(Z) profiles; dtype: "float64" or "float32"; courant: 2 nu_max dt / dZ^2 at the planned
+    viscosity bound.
+    """
+
+    scheme: str
+    reason: str
+    nz: int
+    n_steps: int
+    dt: float
+    record_every: int
+    snapshot_times: tuple
+    dtype: str
+    courant: float
+
+    @property
+    def t_end(self) -> float:
+        return self.n_steps * self.dt
+
+    @property
+    def n_records(self) -> int:
+        return self.n_steps // self.record_every
+
+
+def choose_scheme(scene, requested: str):
+    """(scheme, reason): the least model the scene needs, or the one requested."""
+    validation.check_choice("scheme", requested, SCHEMES)
+    inviscid = isinstance(scene.rheology, Inviscid) or (
+        isinstance(scene.rheology, ConstantViscosity) and float(scene.rheology.nu) == 0.0
+    )
+    if requested == "moving-interface":
+        raise ValueError("scheme = 'moving-interface' is not available yet (planned: section 4.1)")
+    if requested == "auto":
+        if inviscid:
+            return "analytic", "auto: inviscid scene, exact solution eqs. (15)-(17)"
+        return "projection", "auto: viscous scene, projection scheme eqs. (28)-(32)"
+    if requested == "analytic" and not inviscid:
+        raise ValueError(
+            f"scheme = 'analytic' needs an inviscid scene (nu = 0); got rheology "
+            f"'{scene.rheology.name}' with nu = {float(scene.rheology.nu):g} m^2/s"
+        )
+    if requested == "projection" and inviscid:
+        raise ValueError("scheme = 'projection' needs nu > 0; valid range nu in (0, inf) m^2/s "
+                         "(use scheme 'analytic' for an inviscid scene)")
+    return requested, f"requested: {requested}"
+
+
+def plan(scene, *, scheme="auto", nz=200, t_end=None, snapshots=None, courant=0.9,
+         record_every=1, dtype="float64") -> Plan:
+    """Fix the scheme, grid and time steps for a concrete, validated scene.
+
+    nz: cells (>= 4); t_end: end time [s] (default: the stopping bound of the module docstring);
+    snapshots: times [s] of U(Z) profiles (default: 0, 1/4, 1/2, 3/4 of t_end);
+    courant: 2 nu_max dt/dZ^2 in (0, 1] (eq. 30); record_every: record b every this many steps;
+    dtype: "float64" or "float32".
+    """
+    from jaxflow.scene import validate
+
+    validate(scene)
+    chosen, reason = choose_scheme(scene, scheme)
+    validation.check_int("nz", nz, 4, 1_000_000)
+    validation.check_int("record_every", record_every, 1)
+    validation.check_choice("dtype", dtype, DTYPES)
+    courant = validation.check_range("courant", courant, 0.0, 1.0, low_open=True)
+    if t_end is None:
+        t_bound = float(analytic.stopping_time(scene))
+        t_end = min(1.01 * t_bound, MAX_TIME) if math.isfinite(t_bound) else MAX_TIME
+        extra_steps = 2
+    else:
+        t_end = validation.check_range("t_end", t_end, 0.0, low_open=True, unit="s")
+        extra_steps = 0
+    if snapshots is None:
+        snapshots = tuple(f * t_end for f in (0.0, 0.25, 0.5, 0.75))
+    snapshots = tuple(
+        validation.check_range("snapshot time", s, 0.0, t_end, unit="s") for s in snapshots
+    )
+
+    dz = float(scene.h) / nz
+    nu_max = float(scene.rheology.viscosity_bound(scene))
+    dt_cfl = courant * dz**2 / (2.0 * nu_max) if nu_max > 0 else math.inf
+    n_steps = max(math.ceil(t_end / dt_cfl), MIN_STEPS) if chosen == "projection" else ANALYTIC_RECORDS
+    n_steps = record_every * math.ceil(n_steps / record_every)
+    dt = t_end / n_steps
+    if extra_steps:
+        n_steps += extra_steps * record_every
+    return Plan(
+        scheme=chosen, reason=reason, nz=nz, n_steps=n_steps, dt=dt, record_every=record_every,
+        snapshot_times=snapshots, dtype=dtype, courant=2.0 * nu_max * dt / dz**2,
+    )
