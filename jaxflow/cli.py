@@ -11,6 +11,7 @@ import argparse
 import json
 import math
 import os
+import re
 import sys
 import tempfile
 import time
@@ -19,7 +20,16 @@ PROFILE_CHOICES = ("linear", "exponential", "bagnold")
 RHEOLOGY_CHOICES = ("inviscid", "constant", "mu-i")
 
 
+# argparse takes "-1e-5" for an option (its number pattern has no exponent); accept it as a value
+# so that a negative viscosity gets the range message rather than "expected one argument".
+_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+
+
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = _NUMBER
+
     def error(self, message):  # one line, exit code 2, no usage dump
         self.exit(2, f"{self.prog}: error: {message}\n")
 
@@ -60,6 +70,8 @@ def build_parser():
                    help="2 nu dt / dZ^2, in (0, 1] (0.9), eq. (30)")
     s.add_argument("--record-every", type=int, default=1,
                    help="record b every this many steps (1)")
+    s.add_argument("--interface", choices=("continuous", "eq32", "eq31"), default="continuous",
+                   help="reconstruction of b from U (continuous: differentiable form of eq. 32)")
     s.add_argument("--json", metavar="PATH", help="write the results as JSON")
     s.add_argument("--plot", metavar="PATH", help="write b(t) and U(Z) as a PNG")
     s.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -109,7 +121,7 @@ def run_simulate(args, log):
     scene = scene_from_args(args)
     plan = jf.plan(scene, scheme=args.scheme, nz=args.nz, t_end=args.t_end,
                    snapshots=args.snapshots, courant=args.courant, record_every=args.record_every,
-                   dtype=args.dtype)
+                   dtype=args.dtype, interface=args.interface)
     log(f"jaxflow: {plan.reason}; nz = {plan.nz}, {plan.n_steps} steps of {plan.dt:.3g} s "
         f"to t = {plan.t_end:.4g} s")
     start = time.perf_counter()

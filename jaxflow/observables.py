@@ -32,13 +32,15 @@ def interface_first_moving_cell(U, h):
     return jnp.where(jnp.any(moving), j * (h / nz), h)
 
 
-def interface_position(U, h, C0):
+def interface_position_eq32(U, h, C0):
     """b = max(Z_k - sqrt(2 U_k / C0), 0), k = min{j : U_j >= C0 dZ^2 / 2}, eq. (32) [m].
 
     U: velocities at the cell centres [m/s]; h: layer thickness [m]; C0: curvature of U at the
-    interface [1/(m s)], S/nu for a constant viscosity (eq. 7).
-    Near the free surface, when no cell reaches the threshold, the last cell is used (this keeps
-    b continuous there); once every cell is at rest, b = h.
+    interface [1/(m s)], S/nu for a constant viscosity (eq. 7). When no cell reaches the threshold
+    the last cell is used; once every cell is at rest, b = h.
+
+    b jumps where k changes unless U is exactly parabolic near the interface, so derivatives of
+    time-integrated quantities built on it miss the jumps: use :func:`interface_position`.
     """
     nz = U.shape[-1]
     dz = h / nz
@@ -47,6 +49,46 @@ def interface_position(U, h, C0):
     Zk = (k + 0.5) * dz
     b = jnp.maximum(Zk - _safe_sqrt(2.0 * U[k] / C0), 0.0)
     return jnp.where(jnp.any(U > 0.0), b, h)
+
+
+def _ramp(x):
+    """C^1 step from 0 at x <= 1 to 1 at x >= 4 in the variable sqrt(x) (smoothstep)."""
+    above = x > 1.0
+    s = jnp.clip(jnp.sqrt(jnp.where(above, x, 1.0)) - 1.0, 0.0, 1.0)
+    return jnp.where(above, s * s * (3.0 - 2.0 * s), 0.0)
+
+
+def interface_position(U, h, C0):
+    """Eq. (32) with its index selection smoothed, so that b is continuous in U [m].
+
+    Eq. (32) takes the estimate b_j = Z_j - sqrt(2 U_j / C0) of the first cell whose velocity
+    reaches C0 dZ^2 / 2, i.e. whose distance to the interface on the parabola U = (C0/2)(Z - b)^2
+    (eq. 7) is at least dZ. Here the hard "first cell" becomes the weights w_j = psi_j - psi_{j-1}
+    of a C^1 ramp psi_j = psi(U_j / (C0 dZ^2 / 2)) rising from 0 to 1 as that distance goes from dZ
+    to 2 dZ:
+
+        b = sum_j w_j b_j + (1 - psi_nz) h,   clipped to [0, h].
+
+    For a parabola all b_j are equal and b is exact; a cell contributes only once its velocity is
+    above the threshold, so sqrt never sees small U and the derivatives stay bounded; the last term
+    takes b continuously to h as the top cell comes to rest. With psi a unit step at the threshold
+    this is eq. (32) itself. Unlike eq. (32), which jumps where k changes, it gives derivatives of
+    time-integrated misfits that agree with finite differences.
+    """
+    nz = U.shape[-1]
+    dz = h / nz
+    Z = (jnp.arange(nz, dtype=U.dtype) + 0.5) * dz
+    psi = _ramp(U / (0.5 * C0 * dz**2))
+    w = jnp.diff(psi, prepend=0.0)
+    b_j = Z - _safe_sqrt(2.0 * U / C0)
+    return jnp.clip(jnp.sum(w * b_j) + (1.0 - psi[-1]) * h, 0.0, h)
+
+
+INTERFACES = {
+    "continuous": interface_position,
+    "eq32": interface_position_eq32,
+    "eq31": lambda U, h, C0: interface_first_moving_cell(U, h),
+}
 
 
 def locate_crossing(t0, dt, m0, m1):

@@ -26,7 +26,7 @@ def plot_solution(solution, path, title=None):
     ax_b.set_ylabel("interface position b [m]")
     ax_b.legend(fontsize=8, loc="lower right")
     Z = np.asarray(solution.Z)
-    for ts, u in zip(np.asarray(solution.snapshot_times), np.asarray(solution.U)):
+    for ts, u in zip(np.asarray(solution.snapshot_times), np.asarray(solution.U), strict=True):
         ax_u.plot(u, Z, label=f"t = {ts:.3g} s")
     ax_u.set_xlabel("U [m/s]")
     ax_u.set_ylabel("Z [m]")

@@ -29,7 +29,7 @@ DEFAULTS = dict(theta_deg=22.0, delta_deg=26.0, h=0.02, b0=0.005)
 
 
 def source_term(theta, delta, g=GRAVITY):
-    """S = g cos(theta) (tan(delta) - tan(theta)) [m/s^2], eq. (14) (= eq. (10) with mu_s = tan delta).
+    """S = g cos(theta) (tan(delta) - tan(theta)) [m/s^2], eq. (14) (eq. (10), mu_s = tan delta).
 
     theta: slope angle [rad]; delta: friction angle [rad]; g: gravity [m/s^2].
     S > 0 means friction wins over gravity and the layer decelerates.
@@ -104,31 +104,38 @@ def _numbers(obj) -> dict:
 
 
 def validate(scene: Scene) -> Scene:
-    """Check every input of a scene with concrete values; raise ValueError naming the first bad one.
+    """Check every input of a scene; raise ValueError naming the first bad one.
 
-    Scenes holding tracers (inside ``jit`` or ``grad``) are returned unchecked.
+    Leaves that are tracers (inside ``jit`` or ``grad``) cannot be checked and are skipped.
     """
-    leaves = [scene.theta, scene.delta, scene.h, scene.b0, scene.g]
-    if not all(validation.is_concrete(x) for x in leaves):
-        return scene
-    theta = validation.check_range("theta", math.degrees(float(scene.theta)), 0.0, 90.0,
-                                   low_open=True, high_open=True, unit="deg")
-    delta = validation.check_range("delta", math.degrees(float(scene.delta)), 0.0, 90.0,
-                                   low_open=True, high_open=True, unit="deg")
-    h = validation.check_range("h", scene.h, 0.0, low_open=True, unit="m")
-    validation.check_range("b0", scene.b0, 0.0, h, high_open=True, unit="m")
-    validation.check_range("g", scene.g, 0.0, low_open=True, unit="m/s^2")
-    if theta >= delta:
+
+    def check(name, value, *args, **kwargs):
+        if validation.is_concrete(value):
+            return validation.check_range(name, value, *args, **kwargs)
+        return None
+
+    theta = check("theta", _degrees(scene.theta), 0.0, 90.0, low_open=True, high_open=True,
+                  unit="deg")
+    delta = check("delta", _degrees(scene.delta), 0.0, 90.0, low_open=True, high_open=True,
+                  unit="deg")
+    h = check("h", scene.h, 0.0, low_open=True, unit="m")
+    check("b0", scene.b0, 0.0, h if h is not None else math.inf, high_open=True, unit="m")
+    check("g", scene.g, 0.0, low_open=True, unit="m/s^2")
+    if theta is not None and delta is not None and theta >= delta:
         raise ValueError(
             f"theta = {theta:g} deg must be below delta = {delta:g} deg: a static layer needs "
             "theta < delta (eq. 11); theta >= delta is not available yet"
         )
     if not isinstance(scene.profile, (LinearProfile, ExponentialProfile, BagnoldProfile)):
         raise ValueError(f"profile = {scene.profile!r} is not a jaxflow profile")
-    for name, value in _numbers(scene.profile).items():
-        validation.check_range(name, value, 0.0, low_open=True)
+    for f in dataclasses.fields(scene.profile):
+        check(f.name, getattr(scene.profile, f.name), 0.0, low_open=True)
     if isinstance(scene.rheology, ConstantViscosity):
-        validation.check_range("nu", scene.rheology.nu, 0.0, unit="m^2/s")
+        check("nu", scene.rheology.nu, 0.0, unit="m^2/s")
     elif not isinstance(scene.rheology, Inviscid):
         raise ValueError(f"rheology = {scene.rheology!r} is not a jaxflow rheology")
     return scene
+
+
+def _degrees(angle):
+    return math.degrees(float(angle)) if validation.is_concrete(angle) else angle

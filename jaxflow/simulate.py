@@ -13,8 +13,9 @@ def simulate(scene, *, plan=None, **settings):
     settings (used only when ``plan`` is None; see :func:`jaxflow.plan`): scheme ("auto",
     "analytic", "projection"), nz, t_end [s], snapshots [s], courant, record_every, dtype.
 
-    To differentiate with respect to scene parameters, build the plan from concrete values first and
-    pass it: ``p = jaxflow.plan(scene); jax.grad(lambda nu: simulate(scene_of(nu), plan=p).b.mean())``.
+    To differentiate with respect to scene parameters, build the plan from concrete values first
+    and pass it: ``p = jaxflow.plan(scene)``, then
+    ``jax.grad(lambda nu: simulate(scene_of(nu), plan=p).b.mean())``.
     The derivative is that of the discrete solution on the fixed time grid of ``p``.
     """
     if plan is None:

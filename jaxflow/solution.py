@@ -52,7 +52,7 @@ class Solution:
             "profiles": [
                 {"t": float(ts), "Z": np.asarray(self.Z, dtype=float).tolist(),
                  "U": np.asarray(u, dtype=float).tolist()}
-                for ts, u in zip(np.asarray(self.snapshot_times), np.asarray(self.U))
+                for ts, u in zip(np.asarray(self.snapshot_times), np.asarray(self.U), strict=True)
             ],
             "numerics": {
                 "nz": self.plan.nz, "n_steps": self.plan.n_steps, "dt": self.plan.dt,

@@ -1,9 +1,9 @@
 """Solver settings and the static time grid.
 
-``lax.scan`` needs its length at trace time, while the CFL step of eq. (30) depends on the viscosity,
-a traced parameter. jaxflow resolves this by *planning*: :func:`plan` reads the concrete scene once,
-before any tracing, and fixes the number of steps N and the step dt = t_end / N with
-2 nu_max dt / dZ^2 = courant <= 1. The resulting :class:`Plan` is hashable and is a static
+``lax.scan`` needs its length at trace time, while the CFL step of eq. (30) depends on the
+viscosity, a traced parameter. jaxflow resolves this by *planning*: :func:`plan` reads the
+concrete scene once, before any tracing, and fixes the number of steps N and the step
+dt = t_end / N with 2 nu_max dt / dZ^2 = courant <= 1. The resulting :class:`Plan` is hashable and is a static
 argument of the jitted solvers. Derivatives are therefore derivatives of the discrete solution
 on a fixed time grid: when a parameter moves away from the planned value the grid does not follow,
 and the achieved Courant number is reported in the solution (``Solution.courant``) so a caller can
@@ -24,11 +24,12 @@ import math
 from jaxflow import analytic, validation
 from jaxflow.rheology import ConstantViscosity, Inviscid
 
-MAX_TIME = 100.0  # s: longest default run (a layer that has not stopped by then reports t_stop null)
+MAX_TIME = 100.0  # s: longest default run; a layer still moving then reports t_stop null
 MIN_STEPS = 400  # time steps at least, so that b(t) is resolved even when the CFL step is large
 ANALYTIC_RECORDS = 1000  # samples of the exact b(t)
 SCHEMES = ("auto", "analytic", "projection", "moving-interface")
 DTYPES = ("float64", "float32")
+INTERFACE_CHOICES = ("continuous", "eq32", "eq31")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,7 +40,8 @@ class Plan:
     nz: number of cells, dZ = h / nz; n_steps: time steps N; dt: time step [s];
     record_every: the interface is recorded every this many steps; snapshot_times: times [s] of
     the U(Z) profiles; dtype: "float64" or "float32"; courant: 2 nu_max dt / dZ^2 at the planned
-    viscosity bound.
+    viscosity bound; interface: reconstruction of b from U, "continuous" (default, differentiable
+    form of eq. 32), "eq32" or "eq31" (see :mod:`jaxflow.observables`).
     """
 
     scheme: str
@@ -51,6 +53,7 @@ class Plan:
     snapshot_times: tuple
     dtype: str
     courant: float
+    interface: str = "continuous"
 
     @property
     def t_end(self) -> float:
@@ -85,13 +88,13 @@ def choose_scheme(scene, requested: str):
 
 
 def plan(scene, *, scheme="auto", nz=200, t_end=None, snapshots=None, courant=0.9,
-         record_every=1, dtype="float64") -> Plan:
+         record_every=1, dtype="float64", interface="continuous") -> Plan:
     """Fix the scheme, grid and time steps for a concrete, validated scene.
 
     nz: cells (>= 4); t_end: end time [s] (default: the stopping bound of the module docstring);
     snapshots: times [s] of U(Z) profiles (default: 0, 1/4, 1/2, 3/4 of t_end);
     courant: 2 nu_max dt/dZ^2 in (0, 1] (eq. 30); record_every: record b every this many steps;
-    dtype: "float64" or "float32".
+    dtype: "float64" or "float32"; interface: "continuous", "eq32" or "eq31".
     """
     from jaxflow.scene import validate
 
@@ -100,6 +103,7 @@ def plan(scene, *, scheme="auto", nz=200, t_end=None, snapshots=None, courant=0.
     validation.check_int("nz", nz, 4, 1_000_000)
     validation.check_int("record_every", record_every, 1)
     validation.check_choice("dtype", dtype, DTYPES)
+    validation.check_choice("interface", interface, INTERFACE_CHOICES)
     courant = validation.check_range("courant", courant, 0.0, 1.0, low_open=True)
     if t_end is None:
         t_bound = float(analytic.stopping_time(scene))
@@ -117,7 +121,10 @@ def plan(scene, *, scheme="auto", nz=200, t_end=None, snapshots=None, courant=0.
     dz = float(scene.h) / nz
     nu_max = float(scene.rheology.viscosity_bound(scene))
     dt_cfl = courant * dz**2 / (2.0 * nu_max) if nu_max > 0 else math.inf
-    n_steps = max(math.ceil(t_end / dt_cfl), MIN_STEPS) if chosen == "projection" else ANALYTIC_RECORDS
+    if chosen == "projection":
+        n_steps = max(math.ceil(t_end / dt_cfl), MIN_STEPS)
+    else:
+        n_steps = ANALYTIC_RECORDS
     n_steps = record_every * math.ceil(n_steps / record_every)
     dt = t_end / n_steps
     if extra_steps:
@@ -125,4 +132,5 @@ def plan(scene, *, scheme="auto", nz=200, t_end=None, snapshots=None, courant=0.
     return Plan(
         scheme=chosen, reason=reason, nz=nz, n_steps=n_steps, dt=dt, record_every=record_every,
         snapshot_times=snapshots, dtype=dtype, courant=2.0 * nu_max * dt / dz**2,
+        interface=interface,
     )

@@ -3,13 +3,15 @@
 On the cell-centred grid Z_j = (j - 1/2) dZ (j = 1..nz) one step is eq. (29), written in the
 conservative form of eq. (43) so that every rheology supplies only its face flux Phi_{j+1/2}:
 
-    U^{n+1/2}_j = U^n_j - dt S + dt (Phi_{j+1/2} - Phi_{j-1/2}) / dZ,     U^{n+1}_j = max(U^{n+1/2}_j, 0),
+    U^{n+1/2}_j = U^n_j - dt S + dt (Phi_{j+1/2} - Phi_{j-1/2}) / dZ,
+    U^{n+1}_j = max(U^{n+1/2}_j, 0),
 
 with the ghost values U_0 = -U_1 (no slip at the bed) and U_{nz+1} = U_nz (free surface, so the top
 flux vanishes). For a constant viscosity Phi_{j+1/2} = nu (U_{j+1} - U_j)/dZ and this is exactly
 eq. (29); the time step obeys the CFL condition (30), see :mod:`jaxflow.timegrid`. The interface is
-eq. (32) with C0 = S/nu; the stop is the first step whose pre-projection maximum is <= 0, located
-inside the step by linear interpolation of max_j U.
+reconstructed on the parabola of eq. (32) with C0 = S/nu (continuous form by default, see
+:func:`jaxflow.observables.interface_position`); the stop is the first step whose
+pre-projection maximum is <= 0, located inside the step by linear interpolation of max_j U.
 
 Accuracy: first order in dt and second order in dZ for smooth solutions; with dt ~ dZ^2 the fitted
 order in dZ is reported by the tests. The loop is a nested ``lax.scan`` (records of
@@ -25,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxflow.observables import cell_centres, interface_position, locate_crossing, lowest_interface
+from jaxflow.observables import INTERFACES, cell_centres, locate_crossing, lowest_interface
 from jaxflow.solution import Solution
 
 
@@ -66,6 +68,7 @@ def solve(scene, plan):
     S = scene.source_term
     C0 = scene.rheology.interface_curvature(scene)
     rheology = scene.rheology
+    interface = INTERFACES[plan.interface]
 
     slot_of_step, (rows_lo, rows_hi), w, n_rows, final_row = snapshot_slots(plan)
 
@@ -82,7 +85,7 @@ def solve(scene, plan):
 
     def record(carry, slots):
         carry, _ = jax.lax.scan(step, carry, slots)
-        return carry, interface_position(carry[0], h, C0)
+        return carry, interface(carry[0], h, C0)
 
     U0 = scene.initial_velocity(Z)
     carry = (U0, jnp.zeros((), dtype), jnp.full((), jnp.inf, dtype), jnp.zeros((n_rows, nz), dtype))

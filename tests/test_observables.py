@@ -1,0 +1,88 @@
+"""The interface reconstructions (eqs. 31, 32) and the minimum / crossing locators."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxflow import observables
+
+H, NZ = 0.02, 200
+DZ = H / NZ
+C0 = 2.7e4  # S/nu at the paper's parameters (section 4.2), 1/(m s)
+Z = np.asarray(observables.cell_centres(H, NZ))
+
+
+def parabola(b):
+    return jnp.asarray(0.5 * C0 * np.maximum(Z - b, 0.0) ** 2)
+
+
+@pytest.mark.parametrize("reconstruct", [observables.interface_position,
+                                         observables.interface_position_eq32])
+def test_reconstructions_are_exact_on_the_parabola_of_eq7(reconstruct):
+    # Both assume U = (C0/2)(Z - b)^2 above b (eq. 7) and must recover b to round-off
+    # (1e-15 m is ~10 ulp of 0.02 m) wherever two full cells above b are inside the layer.
+    for b in np.linspace(0.0, H - 3 * DZ, 137):
+        assert float(reconstruct(parabola(b), H, C0)) == pytest.approx(b, abs=1e-15)
+
+
+def test_eq31_is_the_first_moving_cell():
+    U = parabola(0.00537)
+    j = int(np.argmax(np.asarray(U) > 0))
+    assert float(observables.interface_first_moving_cell(U, H)) == pytest.approx(j * DZ)
+    assert float(observables.interface_first_moving_cell(jnp.zeros(NZ), H)) == H
+
+
+def test_smoothed_eq32_is_continuous_where_eq32_jumps():
+    # A profile that departs from the parabola eq. (32) assumes, U = (C0/2) d^2 (1 + d/(2 dZ))
+    # with d = Z - foot: eq. (32) then jumps by about half a cell each time its index k changes,
+    # while the smoothed form moves continuously. Sweep the foot over three cells in steps of
+    # dZ/1000 and compare the largest change between neighbouring sweep points.
+    feet = np.linspace(0.005, 0.005 + 3 * DZ, 3001)
+    foot_step = feet[1] - feet[0]
+
+    def sweep(f):
+        out = []
+        for x in feet:
+            d = np.maximum(Z - x, 0.0)
+            out.append(float(f(jnp.asarray(0.5 * C0 * d**2 * (1.0 + 0.5 * d / DZ)), H, C0)))
+        return np.array(out)
+
+    smooth_steps = np.abs(np.diff(sweep(observables.interface_position)))
+    eq32_steps = np.abs(np.diff(sweep(observables.interface_position_eq32)))
+    # Lipschitz: the estimates of two neighbouring cells differ by < 1 cell and the C^1 ramp
+    # blends them over one cell of foot motion, so the slope db/dfoot stays below ~3.
+    assert smooth_steps.max() < 3 * foot_step
+    assert eq32_steps.max() > 0.25 * DZ  # a genuine jump, 250 sweep steps tall
+
+
+def test_smoothed_eq32_derivative_is_bounded_as_a_cell_starts_moving():
+    # A cell with a tiny velocity must not produce a huge derivative (sqrt near 0).
+    U = parabola(0.01)
+    grad = jax.grad(lambda u1: observables.interface_position(U.at[99].set(u1), H, C0))
+    for u in (0.0, 1e-300, 1e-12, 1e-6):
+        assert np.isfinite(float(grad(u)))
+        assert abs(float(grad(u))) < 1e3
+
+
+def test_interface_is_h_once_the_layer_is_at_rest():
+    for f in (observables.interface_position, observables.interface_position_eq32):
+        assert float(f(jnp.zeros(NZ), H, C0)) == H
+
+
+def test_lowest_interface_is_exact_for_a_parabola_in_time():
+    t = np.linspace(0.0, 1.0, 101)
+    b = 0.004 + 0.3 * (t - 0.3137) ** 2
+    t_c, b_min = observables.lowest_interface(jnp.asarray(t), jnp.asarray(b))
+    assert float(t_c) == pytest.approx(0.3137, abs=1e-12)
+    assert float(b_min) == pytest.approx(0.004, abs=1e-15)
+
+
+def test_lowest_interface_at_the_start_is_the_first_sample():
+    t = np.linspace(0.0, 1.0, 11)
+    t_c, b_min = observables.lowest_interface(jnp.asarray(t), jnp.asarray(0.005 + t))
+    assert float(t_c) == 0.0 and float(b_min) == 0.005
+
+
+def test_locate_crossing_is_linear_interpolation():
+    assert float(observables.locate_crossing(1.0, 0.5, 3.0, -1.0)) == pytest.approx(1.375)

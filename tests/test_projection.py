@@ -1,0 +1,170 @@
+"""The projection scheme (section 4.2): convergence, the inviscid limit, invariants, gradients."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import central_difference, fitted_order, rms_on
+
+import jaxflow as jf
+
+
+def viscous(theta=22.0, nu=5e-5, **kwargs):
+    return jf.Scene.from_degrees(theta, 26.0, rheology=jf.ConstantViscosity(nu), **kwargs)
+
+
+@pytest.fixture(scope="module")
+def grid_sequence():
+    """theta = 19 deg, nu = 5e-5: nz doubling from 50 to 800 (dt ~ dZ^2 at courant 0.9)."""
+    scene = viscous(19.0)
+    return {nz: jf.simulate(scene, nz=nz) for nz in (50, 100, 200, 400, 800)}
+
+
+def test_grid_convergence_of_b_and_t_stop(grid_sequence, record_property):
+    # Orders are fitted from differences of successive doublings (no reference solution needed).
+    # The scheme is second order in dZ for smooth solutions (dt ~ dZ^2); d2U/dZ2 jumps at the
+    # interface and the reconstruction is exact only for the parabola of eq. (7), so the order of
+    # b may be lower. The window [1.5, 2.5] states "clearly better than first order, at most
+    # second" and would catch a first-order regression. Measured: about 1.8 (b), 1.9 (t_stop).
+    sols = grid_sequence
+    nzs = sorted(sols)
+    t_max = 0.9 * float(sols[800].t_stop)
+    db = [rms_on(sols[2 * n].t, sols[2 * n].b, sols[n].t, sols[n].b, t_max) for n in nzs[:-1]]
+    dts = [abs(float(sols[n].t_stop) - float(sols[2 * n].t_stop)) for n in nzs[:-1]]
+    order_b = fitted_order(nzs[:-1], db)
+    # t_stop on the two coarsest grids is limited by the minimum number of time steps (the CFL
+    # step there is coarser than the 400-step floor), so its order is fitted from nz >= 100.
+    order_t = fitted_order(nzs[1:-1], dts[1:])
+    record_property("order_b", order_b)
+    record_property("order_t_stop", order_t)
+    print(f"fitted orders: b {order_b:.2f}, t_stop {order_t:.2f}; rms(b) steps {db}")
+    assert 1.5 <= order_b <= 2.5
+    assert 1.5 <= order_t <= 2.5
+    assert db[-1] < 5e-6  # m: nz = 400 vs 800 agree to 0.05 cell of the nz = 200 grid
+
+
+def test_viscous_interface_penetrates_the_static_layer(grid_sequence):
+    # Section 4.4: with viscosity b first drops below b0 (erosion), then rises to h.
+    sol = grid_sequence[200]
+    assert float(sol.b_min) < 0.005
+    assert 0.0 < float(sol.t_c) < float(sol.t_stop)
+    assert float(sol.b[-1]) == pytest.approx(0.02)
+
+
+def test_inviscid_limit(record_property):
+    # As nu decreases the solution approaches eq. (15)-(17). The gap in t_stop is expected to
+    # shrink like a power of nu (the paper's Figure 13 suggests about nu^(1/4) for nu in
+    # [1e-5, 1e-3]); each decade of nu must shrink every gap, and t_stop's by at least 10^0.25.
+    exact = jf.Scene.from_degrees(22.0, 26.0, rheology=jf.Inviscid())
+    t0 = float(jf.analytic.stopping_time(exact))
+    nus = (1e-4, 1e-5, 1e-6)
+    gaps_b, gaps_t, gaps_u = [], [], []
+    for nu in nus:
+        sol = jf.simulate(viscous(22.0, nu), nz=200, snapshots=(0.2, 0.6))
+        gaps_b.append(rms_on(sol.t, np.asarray(jf.analytic.interface(exact, sol.t)),
+                             sol.t, sol.b, 0.9 * float(sol.t_stop)))
+        gaps_t.append(t0 - float(sol.t_stop))
+        exact_u = jf.analytic.velocity(exact, sol.snapshot_times[:, None], sol.Z[None, :])
+        gaps_u.append(float(jnp.max(jnp.abs(sol.U - exact_u))))
+    exponent = np.polyfit(np.log(nus), np.log(gaps_t), 1)[0]  # gap ~ nu^exponent
+    record_property("t_stop_gap_exponent", exponent)
+    print(f"t_stop(0) - t_stop(nu) = {gaps_t} for nu = {nus}: exponent {exponent:.2f}")
+    assert all(g > 0 for g in gaps_t), "viscosity shortens the run (maximum principle)"
+    for gaps in (gaps_b, gaps_t, gaps_u):
+        assert gaps[0] > gaps[1] > gaps[2]
+    assert exponent >= 0.25
+
+
+def test_discrete_invariants():
+    # Monotone explicit scheme under (30): U >= 0, nondecreasing in Z, b in [0, h], and the
+    # discrete maximum principle max U(t) <= U0(h) - S t.
+    scene = viscous(24.0, 1e-4)
+    sol = jf.simulate(scene, nz=100, snapshots=(0.0, 0.1, 0.5, 1.0, 1.5))
+    U = np.asarray(sol.U)
+    assert np.all(U >= 0.0)
+    assert np.all(np.diff(U, axis=1) >= -1e-15)
+    assert np.all((np.asarray(sol.b) >= 0.0) & (np.asarray(sol.b) <= scene.h))
+    t = np.asarray(sol.snapshot_times)
+    bound = float(scene.surface_velocity) - float(scene.source_term) * t
+    assert np.all(U.max(axis=1) <= bound + 1e-12)
+    # the t = 0 profile is U0 itself, up to the round-off of the fused jitted evaluation
+    np.testing.assert_allclose(U[0], np.asarray(scene.initial_velocity(sol.Z)), rtol=1e-14)
+    assert float(sol.courant) <= 1.0
+
+
+def test_snapshots_interpolate_linearly_between_steps():
+    scene = viscous()
+    p = jf.plan(scene, nz=50)
+    n = 37
+    times = (n * p.dt, (n + 0.5) * p.dt, (n + 1) * p.dt)
+    p = jf.plan(scene, nz=50, snapshots=times)
+    U = np.asarray(jf.simulate(scene, plan=p).U)
+    np.testing.assert_allclose(U[1], 0.5 * (U[0] + U[2]), rtol=1e-14, atol=1e-16)
+
+
+def test_float32_agrees_with_float64(record_property):
+    # Single precision carries ~6e-8 relative error per operation; a random walk over 1.5e4
+    # steps on O(1 m/s) velocities moves the interface by ~1e-7 m. The bounds (1e-6 m rms, a
+    # hundredth of a cell; 1e-5 relative in t_stop) sit an order above that estimate; measured:
+    # about 1e-8 m and 1e-6.
+    scene = viscous()
+    s64 = jf.simulate(scene, nz=200)
+    s32 = jf.simulate(scene, nz=200, dtype="float32")
+    assert s32.b.dtype == jnp.float32 and s32.U.dtype == jnp.float32
+    db = rms_on(s64.t, s64.b, np.asarray(s32.t, float), np.asarray(s32.b, float),
+                0.9 * float(s64.t_stop))
+    dt = abs(float(s32.t_stop) - float(s64.t_stop)) / float(s64.t_stop)
+    record_property("float32_rms_b", db)
+    record_property("float32_rel_t_stop", dt)
+    print(f"float32 vs float64: rms b {db:.2e} m, t_stop {dt:.2e} relative")
+    assert db < 1e-6
+    assert dt < 1e-5
+
+
+# ---- gradients -------------------------------------------------------------------------------
+
+GRAD_NZ = 50
+
+
+@pytest.fixture(scope="module")
+def observables_of():
+    """Scalars of one projection run as a function of (nu, delta), on one fixed plan."""
+    base = viscous()
+    plan = jf.plan(base, nz=GRAD_NZ, snapshots=(0.3,))
+
+    @jax.jit
+    def scalars(nu, delta):
+        sol = jf.simulate(base.replace(rheology=jf.ConstantViscosity(nu), delta=delta), plan=plan)
+        return jnp.stack([jnp.mean(sol.b), sol.t_stop, sol.b_min, sol.b[len(sol.b) // 3],
+                          jnp.mean(sol.U[0])])
+
+    return scalars, 5e-5, float(base.delta)
+
+
+def test_forward_and_reverse_mode_agree(observables_of):
+    # The same linearisation evaluated in two orders: agreement to accumulated round-off.
+    scalars, nu, delta = observables_of
+    rev = jax.jacrev(scalars, argnums=(0, 1))(nu, delta)
+    fwd = jax.jacfwd(scalars, argnums=(0, 1))(nu, delta)
+    for r, f in zip(rev, fwd, strict=True):
+        np.testing.assert_allclose(np.asarray(f), np.asarray(r), rtol=1e-10)
+        assert np.all(np.isfinite(np.asarray(r)))
+
+
+@pytest.mark.parametrize("argnum", [0, 1], ids=["nu", "delta"])
+def test_gradients_match_central_differences(observables_of, argnum):
+    # Relative FD step 1e-6: truncation error O(1e-12); round-off ~1e-14 accumulated over the run
+    # divided by the step, ~1e-8. The solution is piecewise smooth in the parameters (projection
+    # and cell activations are kinks about 1e-4 apart in relative parameter), so a 1e-6 stencil
+    # sits inside one smooth piece; rtol 1e-4 keeps two orders of margin over what we observe.
+    scalars, nu, delta = observables_of
+    x0 = (nu, delta)
+    ad = np.asarray(jax.jacrev(scalars, argnums=argnum)(nu, delta))
+
+    def f(x):
+        args = list(x0)
+        args[argnum] = x
+        return scalars(*args)
+
+    fd = central_difference(f, x0[argnum], 1e-6)
+    np.testing.assert_allclose(ad, fd, rtol=1e-4, atol=1e-12 * np.abs(fd).max())
