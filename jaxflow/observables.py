@@ -58,6 +58,19 @@ def _ramp(x):
     return jnp.where(above, s * s * (3.0 - 2.0 * s), 0.0)
 
 
+def resolved_curvature(C0, shear, dz):
+    """C0 of eq. (32), capped at 2 shear / dZ where the parabola is thinner than half a cell.
+
+    The parabolic zone above the interface is about nu alpha / S thick (alpha the shear above it,
+    section 4.3). When it is under half a cell the profile is linear at the cell scale, and the
+    threshold C0 dZ^2 / 2 = S dZ^2 / (2 nu) exceeds the velocity of cells that already move
+    (eq. (32) is then off by centimetres for nu = 1e-8 at nz = 200). With the cap, the threshold is
+    the velocity one cell above the interface at shear ``shear`` [1/s], and b stays within about a
+    cell; whenever the zone is resolved, C0 < 2 shear / dZ and nothing changes.
+    """
+    return jnp.minimum(C0, 2.0 * shear / dz)
+
+
 def interface_position(U, h, C0):
     """Eq. (32) with its index selection smoothed, so that b is continuous in U [m].
 
@@ -74,6 +87,7 @@ def interface_position(U, h, C0):
     takes b continuously to h as the top cell comes to rest. With psi a unit step at the threshold
     this is eq. (32) itself. Unlike eq. (32), which jumps where k changes, it gives derivatives of
     time-integrated misfits that agree with finite differences.
+
     """
     nz = U.shape[-1]
     dz = h / nz
@@ -110,10 +124,10 @@ def lowest_interface(t, b):
     im, ip = jnp.clip(i - 1, 0, n - 1), jnp.clip(i + 1, 0, n - 1)
     bm, b0, bp = b[im], b[i], b[ip]
     curv = bm - 2.0 * b0 + bp
-    ok = inner & (curv > 0.0)
+    ok = inner & (curv > 0.0) & (b0 > 0.0)  # a clipped b = 0 is not a parabola's vertex
     safe = jnp.where(ok, curv, 1.0)
     shift = jnp.where(ok, 0.5 * (bm - bp) / safe, 0.0)  # in units of the sample spacing, |.| <= 1/2
     spacing = t[ip] - t[i]
     t_c = t[i] + shift * spacing
-    b_min = b0 - jnp.where(ok, 0.125 * (bm - bp) ** 2 / safe, 0.0)
+    b_min = jnp.maximum(b0 - jnp.where(ok, 0.125 * (bm - bp) ** 2 / safe, 0.0), 0.0)
     return t_c, b_min

@@ -1,10 +1,10 @@
 """Initial velocity profiles U^0(Z) of section 3.2, and the closed-form interface b(t) of eq. (16).
 
-Each profile vanishes on the static layer [0, b0] and increases on (b0, h). Besides U^0 it gives the
-inverse of U^0 on [b0, h], which is the exact inviscid interface b(t) = (U^0)^{-1}(S t) (eq. 16)
-written in closed form (section 3.2, items 1-3). All quantities are SI: Z, b0, h in m, U in m/s,
-S in m/s^2, t in s. Every function is written with ``jax.numpy`` and is differentiable.
-"""
+Each profile vanishes on the static layer [0, b0] and increases on (b0, h). Besides U^0 it gives
+its shear just above b0 and the inverse of U^0 on [b0, h], which is the exact inviscid interface
+b(t) = (U^0)^{-1}(S t) (eq. 16) written in closed form (section 3.2, items 1-3). All quantities are
+SI: Z, b0, h in m, U in m/s, S in m/s^2, t in s. Every function is written with ``jax.numpy`` and
+is differentiable."""
 
 from __future__ import annotations
 
@@ -31,6 +31,10 @@ class LinearProfile:
         """Z such that U^0(Z) = u, for 0 <= u <= U^0(h)."""
         return b0 + u / self.alpha1
 
+    def interface_shear(self, b0, h):
+        """dU^0/dZ just above b0 [1/s]."""
+        return self.alpha1
+
 
 @pytree_dataclass
 class ExponentialProfile:
@@ -50,6 +54,9 @@ class ExponentialProfile:
 
     def inverse(self, u, b0, h):
         return jnp.log(u / self.alpha2 + jnp.exp(self.beta * b0)) / self.beta
+
+    def interface_shear(self, b0, h):
+        return self.alpha2 * self.beta * jnp.exp(self.beta * b0)
 
 
 @pytree_dataclass
@@ -73,6 +80,9 @@ class BagnoldProfile:
         rest = jnp.maximum((h - b0) ** 1.5 - u / self.alpha3, 0.0)
         safe = jnp.where(rest > 0.0, rest, 1.0)
         return h - jnp.where(rest > 0.0, safe ** (2.0 / 3.0), 0.0)
+
+    def interface_shear(self, b0, h):
+        return 1.5 * self.alpha3 * jnp.sqrt(h - b0)
 
 
 PROFILES = {p.name: p for p in (LinearProfile, ExponentialProfile, BagnoldProfile)}

@@ -1,20 +1,19 @@
 """Solver settings and the static time grid.
 
 ``lax.scan`` needs its length at trace time, while the CFL step of eq. (30) depends on the
-viscosity, a traced parameter. jaxflow resolves this by *planning*: :func:`plan` reads the
-concrete scene once, before any tracing, and fixes the number of steps N and the step
-dt = t_end / N with 2 nu_max dt / dZ^2 = courant <= 1. The resulting :class:`Plan` is hashable and is a static
-argument of the jitted solvers. Derivatives are therefore derivatives of the discrete solution
-on a fixed time grid: when a parameter moves away from the planned value the grid does not follow,
-and the achieved Courant number is reported in the solution (``Solution.courant``) so a caller can
-see when it exceeds 1. To differentiate, plan once and pass ``plan=`` to ``simulate``.
+viscosity, a traced parameter. jaxflow resolves this by *planning*: :func:`plan` reads the concrete
+scene once, before any tracing, and fixes the number of steps N and the step dt = t_end / N with 2
+nu_max dt / dZ^2 = courant <= 1. The resulting :class:`Plan` is hashable and is a static argument
+of the jitted solvers. Derivatives are therefore derivatives of the discrete solution on a fixed
+time grid: when a parameter moves away from the planned value the grid does not follow, and the
+achieved Courant number is reported in the solution (``Solution.courant``) so a caller can see when
+it exceeds 1. To differentiate, plan once and pass ``plan=`` to ``simulate``.
 
 The run length defaults to the first time at which the layer is known to be at rest: the maximum
-principle gives max_Z U(t) <= U^0(h) - S t for any nu >= 0 (the diffusion term of eq. (3) is <= 0 at
-a maximum, and the discrete scheme (29) under (30) inherits it), so t_stop(nu) <= t_stop(0) =
+principle gives max_Z U(t) <= U^0(h) - S t for any nu >= 0 (the diffusion term of eq. (3) is <= 0
+at a maximum, and the discrete scheme (29) under (30) inherits it), so t_stop(nu) <= t_stop(0) =
 U^0(h)/S (eq. 17). The default end time is that bound plus 1% (and two steps), capped at
-``MAX_TIME``.
-"""
+``MAX_TIME``."""
 
 from __future__ import annotations
 

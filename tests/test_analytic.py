@@ -79,3 +79,11 @@ def test_exact_solution_gradient_is_finite_at_the_stop():
     g = jax.grad(lambda d: jnp.sum(jf.analytic.interface(scene.replace(delta=d),
                                                          jnp.linspace(0, 1.2 * t_stop, 50))))
     assert np.isfinite(float(g(scene.delta)))
+
+
+@pytest.mark.parametrize("profile", PROFILES, ids=lambda p: p.name)
+def test_interface_shear_is_the_derivative_of_the_profile_above_b0(profile):
+    scene = jf.Scene.from_degrees(22.0, 26.0, profile=profile)
+    slope = jax.grad(lambda z: scene.initial_velocity(z))(scene.b0 + 1e-9)
+    expected = float(profile.interface_shear(scene.b0, scene.h))
+    assert float(slope) == pytest.approx(expected, rel=1e-6)  # 1e-9 m above b0: O(1e-7) change

@@ -168,3 +168,24 @@ def test_gradients_match_central_differences(observables_of, argnum):
 
     fd = central_difference(f, x0[argnum], 1e-6)
     np.testing.assert_allclose(ad, fd, rtol=1e-4, atol=1e-12 * np.abs(fd).max())
+
+
+def test_interface_reaches_the_bed_at_24_degrees_with_nu_1e4():
+    # Section 4.4 / Figure 10c: for nu = 1e-4 m^2/s at 24 deg the interface reaches the bottom;
+    # at 19 deg it stays well above it. b is clipped at the bed, so b_min is exactly 0 there.
+    steep = jf.simulate(viscous(24.0, 1e-4), nz=100)
+    gentle = jf.simulate(viscous(19.0, 1e-4), nz=100)
+    assert float(steep.b_min) == 0.0
+    assert float(gentle.b_min) > 0.001
+
+
+def test_unresolved_parabola_still_tracks_the_interface():
+    # For nu = 1e-8 the parabolic zone above the interface (nu alpha1 / S ~ 1e-6 m) is a
+    # hundredth of a cell, so eq. (32)'s threshold S dZ^2 / (2 nu) ~ 0.4 m/s would exceed the
+    # velocity of moving cells (eq. 32 is then off by centimetres). The capped reconstruction
+    # claims an error of about a cell: assert two cells against the exact inviscid b(t).
+    scene = viscous(22.0, 1e-8)
+    sol = jf.simulate(scene, nz=200)
+    exact = np.asarray(jf.analytic.interface(scene.replace(rheology=jf.Inviscid()), sol.t))
+    early = np.asarray(sol.t) < 0.9 * float(sol.t_stop)
+    assert np.abs(np.asarray(sol.b) - exact)[early].max() < 2 * scene.h / 200

@@ -10,7 +10,9 @@ with the ghost values U_0 = -U_1 (no slip at the bed) and U_{nz+1} = U_nz (free 
 flux vanishes). For a constant viscosity Phi_{j+1/2} = nu (U_{j+1} - U_j)/dZ and this is exactly
 eq. (29); the time step obeys the CFL condition (30), see :mod:`jaxflow.timegrid`. The interface is
 reconstructed on the parabola of eq. (32) with C0 = S/nu (continuous form by default, see
-:func:`jaxflow.observables.interface_position`); the stop is the first step whose
+:func:`jaxflow.observables.interface_position`; C0 is capped where the parabola is thinner than half
+a cell, :func:`jaxflow.observables.resolved_curvature`, with the initial shear at the interface);
+the stop is the first step whose
 pre-projection maximum is <= 0, located inside the step by linear interpolation of max_j U.
 
 Accuracy: first order in dt and second order in dZ for smooth solutions; with dt ~ dZ^2 the fitted
@@ -27,7 +29,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxflow.observables import INTERFACES, cell_centres, locate_crossing, lowest_interface
+from jaxflow.observables import (
+    INTERFACES,
+    cell_centres,
+    locate_crossing,
+    lowest_interface,
+    resolved_curvature,
+)
 from jaxflow.solution import Solution
 
 
@@ -66,7 +74,8 @@ def solve(scene, plan):
     Z = cell_centres(h, nz, dtype)
     depth = h - jnp.arange(nz + 1, dtype=dtype) * dz  # h - Z_{j+1/2}, faces j = 0..nz
     S = scene.source_term
-    C0 = scene.rheology.interface_curvature(scene)
+    C0 = resolved_curvature(scene.rheology.interface_curvature(scene),
+                            scene.profile.interface_shear(scene.b0, h), dz)
     rheology = scene.rheology
     interface = INTERFACES[plan.interface]
 
