@@ -67,7 +67,10 @@ def build_parser():
                         "the run)")
     s.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     s.add_argument("--courant", type=float, default=0.9,
-                   help="2 nu dt / dZ^2, in (0, 1] (0.9), eq. (30)")
+                   help="CFL number in (0, 1] (0.9): 2 nu dt/dZ^2 of eq. (30) for the projection "
+                        "scheme, eq. (25) for the moving-interface scheme")
+    s.add_argument("--dt-max", type=float, default=1e-4,
+                   help="largest (and first) step of the moving-interface scheme [s] (1e-4)")
     s.add_argument("--record-every", type=int, default=1,
                    help="record b every this many steps (1)")
     s.add_argument("--interface", choices=("continuous", "eq32", "eq31"), default="continuous",
@@ -121,9 +124,10 @@ def run_simulate(args, log):
     scene = scene_from_args(args)
     plan = jf.plan(scene, scheme=args.scheme, nz=args.nz, t_end=args.t_end,
                    snapshots=args.snapshots, courant=args.courant, record_every=args.record_every,
-                   dtype=args.dtype, interface=args.interface)
-    log(f"jaxflow: {plan.reason}; nz = {plan.nz}, {plan.n_steps} steps of {plan.dt:.3g} s "
-        f"to t = {plan.t_end:.4g} s")
+                   dtype=args.dtype, interface=args.interface, dt_max=args.dt_max)
+    steps = (f"steps of at most {plan.dt:.3g} s" if plan.scheme == "moving-interface"
+             else f"{plan.n_steps} steps of {plan.dt:.3g} s")
+    log(f"jaxflow: {plan.reason}; nz = {plan.nz}, {steps} to t = {plan.t_end:.4g} s")
     start = time.perf_counter()
     sol = jax.block_until_ready(jf.simulate(scene, plan=plan))
     wall = time.perf_counter() - start

@@ -115,19 +115,24 @@ def locate_crossing(t0, dt, m0, m1):
 def lowest_interface(t, b):
     """(t_c, b_min): time and depth of the lowest recorded interface (Figure 9) [s, m].
 
-    The minimum of the samples is refined by the vertex of the parabola through it and its two
-    neighbours (uniform spacing), which is exact for a locally quadratic b(t).
+    The lowest sample is refined by the vertex of the parabola through it and its two neighbours
+    (any spacing), which is exact for a locally quadratic b(t). A minimum on the bed (b = 0, where
+    b is clipped) is not refined.
     """
     i = jnp.argmin(b)
     n = b.shape[0]
-    inner = (i > 0) & (i < n - 1)
     im, ip = jnp.clip(i - 1, 0, n - 1), jnp.clip(i + 1, 0, n - 1)
-    bm, b0, bp = b[im], b[i], b[ip]
-    curv = bm - 2.0 * b0 + bp
-    ok = inner & (curv > 0.0) & (b0 > 0.0)  # a clipped b = 0 is not a parabola's vertex
-    safe = jnp.where(ok, curv, 1.0)
-    shift = jnp.where(ok, 0.5 * (bm - bp) / safe, 0.0)  # in units of the sample spacing, |.| <= 1/2
-    spacing = t[ip] - t[i]
-    t_c = t[i] + shift * spacing
-    b_min = jnp.maximum(b0 - jnp.where(ok, 0.125 * (bm - bp) ** 2 / safe, 0.0), 0.0)
-    return t_c, b_min
+    t0, t1, t2 = t[im], t[i], t[ip]
+    b0_, b1, b2 = b[im], b[i], b[ip]
+    h01, h12, h02 = t1 - t0, t2 - t1, t2 - t0
+    ok = (i > 0) & (i < n - 1) & (h01 > 0.0) & (h12 > 0.0) & (b1 > 0.0)
+    s01 = (b1 - b0_) / jnp.where(ok, h01, 1.0)
+    s12 = (b2 - b1) / jnp.where(ok, h12, 1.0)
+    a = (s12 - s01) / jnp.where(ok, h02, 1.0)  # second divided difference: b ~ ... + a (t - t1)^2
+    ok = ok & (a > 0.0)
+    slope = s01 + a * h01  # derivative of the parabola at t1
+    safe = jnp.where(ok, a, 1.0)
+    shift = jnp.where(ok, jnp.clip(-slope / (2.0 * safe), -h01, h12), 0.0)
+    t_c = t1 + shift
+    b_min = b1 + jnp.where(ok, slope * shift + a * shift**2, 0.0)
+    return t_c, jnp.maximum(b_min, 0.0)

@@ -14,12 +14,16 @@ from jaxflow.timegrid import Plan
 class Solution:
     """Observables of one run (SI units).
 
-    t: record times [s], shape (R+1,), starting at 0; b: interface position at t [m] (eq. 32 for
-    the projection scheme, eq. 16 for the exact one); t_stop: first time the whole layer is at rest,
-    located within its step [s], +inf if it has not stopped by the end; t_c, b_min: time [s] and
+    t: record times [s], shape (R+1,), starting at 0 (one per step, not uniform, for the
+    moving-interface scheme); b: interface position at t [m] (reconstructed from U by eq. 32 for
+    the projection scheme, tracked by the moving-interface scheme, eq. 16 for the exact one);
+    t_stop: first time the whole layer is at rest, located within its step [s], +inf if it has not
+    stopped by the end; t_c, b_min: time [s] and
     value [m] of the lowest interface; Z: cell centres [m], shape (nz,); snapshot_times [s], shape
     (K,); U: velocity profiles at snapshot_times [m/s], shape (K, nz), linearly interpolated between
-    steps; courant: achieved 2 nu_max dt / dZ^2 (must be <= 1 for the explicit scheme to be stable).
+    steps; courant: achieved 2 nu_max dt / dZ^2 of the projection scheme (must be <= 1 for
+    stability), or the largest dt |b'| / ((h - b) dY) of the moving-interface scheme (eq. 25,
+    exceeded on the first step and where b' accelerates, since the step uses the previous b').
     plan: the static settings (:class:`~jaxflow.timegrid.Plan`).
     """
 

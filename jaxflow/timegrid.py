@@ -26,6 +26,8 @@ from jaxflow.rheology import ConstantViscosity, Inviscid
 MAX_TIME = 100.0  # s: longest default run; a layer still moving then reports t_stop null
 MIN_STEPS = 400  # time steps at least, so that b(t) is resolved even when the CFL step is large
 ANALYTIC_RECORDS = 1000  # samples of the exact b(t)
+DT0 = 1e-4  # s: first (and largest) step of the moving-interface scheme, section 4.1
+MI_SPARE_STEPS = 20_000  # moving-interface steps allowed beyond t_end / dt_max (CFL-limited end)
 SCHEMES = ("auto", "analytic", "projection", "moving-interface")
 DTYPES = ("float64", "float32")
 INTERFACE_CHOICES = ("continuous", "eq32", "eq31")
@@ -35,12 +37,16 @@ INTERFACE_CHOICES = ("continuous", "eq32", "eq31")
 class Plan:
     """Static solver settings (hashable; a static argument under ``jax.jit``).
 
-    scheme: the scheme that runs ("analytic" or "projection"); reason: why it was chosen;
-    nz: number of cells, dZ = h / nz; n_steps: time steps N; dt: time step [s];
+    scheme: the scheme that runs ("analytic", "projection" or "moving-interface"); reason: why it
+    was chosen; nz: number of cells, dZ = h / nz (dY = 1 / nz for the moving-interface scheme,
+    whose profiles are output on the same nz cell centres of [0, h]); n_steps: time steps N (the
+    most steps allowed for the moving-interface scheme); dt: time step [s] (the largest step for
+    the moving-interface scheme, whose steps also obey eq. 25); t_end: end of the run [s];
     record_every: the interface is recorded every this many steps; snapshot_times: times [s] of
     the U(Z) profiles; dtype: "float64" or "float32"; courant: 2 nu_max dt / dZ^2 at the planned
-    viscosity bound; interface: reconstruction of b from U, "continuous" (default, differentiable
-    form of eq. 32), "eq32" or "eq31" (see :mod:`jaxflow.observables`).
+    viscosity bound (projection), or the CFL number of eq. (25) (moving-interface); interface:
+    reconstruction of b from U, "continuous" (default, differentiable form of eq. 32), "eq32" or
+    "eq31" (see :mod:`jaxflow.observables`; "tracked" for the moving-interface scheme).
     """
 
     scheme: str
@@ -53,10 +59,7 @@ class Plan:
     dtype: str
     courant: float
     interface: str = "continuous"
-
-    @property
-    def t_end(self) -> float:
-        return self.n_steps * self.dt
+    t_end: float = 0.0
 
     @property
     def n_records(self) -> int:
@@ -69,8 +72,6 @@ def choose_scheme(scene, requested: str):
     inviscid = isinstance(scene.rheology, Inviscid) or (
         isinstance(scene.rheology, ConstantViscosity) and float(scene.rheology.nu) == 0.0
     )
-    if requested == "moving-interface":
-        raise ValueError("scheme = 'moving-interface' is not available yet (planned: section 4.1)")
     if requested == "auto":
         if inviscid:
             return "analytic", "auto: inviscid scene, exact solution eqs. (15)-(17)"
@@ -80,20 +81,21 @@ def choose_scheme(scene, requested: str):
             f"scheme = 'analytic' needs an inviscid scene (nu = 0); got rheology "
             f"'{scene.rheology.name}' with nu = {float(scene.rheology.nu):g} m^2/s"
         )
-    if requested == "projection" and inviscid:
-        raise ValueError("scheme = 'projection' needs nu > 0; valid range nu in (0, inf) m^2/s "
+    if requested in ("projection", "moving-interface") and inviscid:
+        raise ValueError(f"scheme = '{requested}' needs nu > 0; valid range nu in (0, inf) m^2/s "
                          "(use scheme 'analytic' for an inviscid scene)")
     return requested, f"requested: {requested}"
 
 
 def plan(scene, *, scheme="auto", nz=200, t_end=None, snapshots=None, courant=0.9,
-         record_every=1, dtype="float64", interface="continuous") -> Plan:
+         record_every=1, dtype="float64", interface="continuous", dt_max=DT0) -> Plan:
     """Fix the scheme, grid and time steps for a concrete, validated scene.
 
     nz: cells (>= 4); t_end: end time [s] (default: the stopping bound of the module docstring);
     snapshots: times [s] of U(Z) profiles (default: 0, 1/4, 1/2, 3/4 of t_end);
     courant: 2 nu_max dt/dZ^2 in (0, 1] (eq. 30); record_every: record b every this many steps;
-    dtype: "float64" or "float32"; interface: "continuous", "eq32" or "eq31".
+    dtype: "float64" or "float32"; interface: "continuous", "eq32" or "eq31";
+    dt_max: largest time step of the moving-interface scheme [s] (its first step, section 4.1).
     """
     from jaxflow.scene import validate
 
@@ -117,6 +119,13 @@ def plan(scene, *, scheme="auto", nz=200, t_end=None, snapshots=None, courant=0.
         validation.check_range("snapshot time", s, 0.0, t_end, unit="s") for s in snapshots
     )
 
+    if chosen == "moving-interface":
+        dt_max = validation.check_range("dt_max", dt_max, 0.0, low_open=True, unit="s")
+        return Plan(
+            scheme=chosen, reason=reason, nz=nz, n_steps=math.ceil(t_end / dt_max) + MI_SPARE_STEPS,
+            dt=dt_max, record_every=1, snapshot_times=snapshots, dtype=dtype, courant=courant,
+            interface="tracked", t_end=t_end,
+        )
     dz = float(scene.h) / nz
     nu_max = float(scene.rheology.viscosity_bound(scene))
     dt_cfl = courant * dz**2 / (2.0 * nu_max) if nu_max > 0 else math.inf
@@ -131,5 +140,5 @@ def plan(scene, *, scheme="auto", nz=200, t_end=None, snapshots=None, courant=0.
     return Plan(
         scheme=chosen, reason=reason, nz=nz, n_steps=n_steps, dt=dt, record_every=record_every,
         snapshot_times=snapshots, dtype=dtype, courant=2.0 * nu_max * dt / dz**2,
-        interface=interface,
+        interface=interface, t_end=n_steps * dt,
     )

@@ -47,7 +47,7 @@ def test_invalid_inputs_raise_one_line_value_errors(kwargs, fragment):
 @pytest.mark.parametrize("settings, fragment", [
     (dict(nz=3), "nz = 3 is out of range; valid range [4, 1000000]"),
     (dict(scheme="euler"), "scheme = 'euler' is not one of"),
-    (dict(scheme="moving-interface"), "not available yet"),
+    (dict(scheme="moving-interface", dt_max=-1.0), "dt_max = -1 is out of range"),
     (dict(scheme="analytic"), "scheme = 'analytic' needs an inviscid scene"),
     (dict(courant=1.5), "courant = 1.5 is out of range; valid range (0, 1]"),
     (dict(t_end=-1.0), "t_end = -1 is out of range"),
