@@ -78,6 +78,9 @@ def build_parser():
     s.add_argument("--json", metavar="PATH", help="write the results as JSON")
     s.add_argument("--plot", metavar="PATH", help="write b(t) and U(Z) as a PNG")
     s.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    f = sub.add_parser("figures", help="recompute the paper's Figures 5, 10-13 and Table 1")
+    f.add_argument("--out", default="figures", help="output folder (figures)")
+    f.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     return parser
 
 
@@ -162,10 +165,39 @@ def run_simulate(args, log):
     return 0
 
 
+def run_figures(args, log):
+    from jaxflow.figures import make_all
+
+    out = os.path.abspath(args.out)
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"--out = {args.out!r} exists and is not a folder")
+    start = time.perf_counter()
+    stage = tempfile.mkdtemp(prefix=".jaxflow-figures-", dir=os.path.dirname(out))
+    try:
+        results = make_all(stage, log)
+        for record in results.values():
+            record["png"] = os.path.join(out, os.path.basename(record["png"]))
+        with open(os.path.join(stage, "figures.json"), "w") as f:
+            json.dump({"source": "jaxflow figures: model curves recomputed; experimental values "
+                       "are Table 1 stopping times only", **results}, f, indent=1)
+        os.makedirs(out, exist_ok=True)
+        for name in os.listdir(stage):
+            os.replace(os.path.join(stage, name), os.path.join(out, name))
+    finally:
+        for name in os.listdir(stage):
+            os.unlink(os.path.join(stage, name))
+        os.rmdir(stage)
+    log(f"jaxflow figures: wrote {len(results)} figures and figures.json to {out} "
+        f"in {time.perf_counter() - start:.0f} s")
+    return 0
+
+
 def main(argv=None):
     args = build_parser().parse_args(argv)
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     try:
+        if args.command == "figures":
+            return run_figures(args, log)
         return run_simulate(args, log)
     except ValueError as err:
         print(f"jaxflow {args.command}: error: {err}", file=sys.stderr)

@@ -83,3 +83,19 @@ def test_console_script_exit_code_and_single_line(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip() == ("jaxflow simulate: error: h = -1 is out of range; "
                                    "valid range (0, inf) m")
+
+
+def test_figures_command_writes_pngs_and_json_atomically(tmp_path, monkeypatch):
+    # The full set takes ~30 s and runs in the notebook test; here one cheap figure checks the
+    # command's contract: PNG + figures.json in --out, nothing left in the staging folder.
+    from jaxflow import figures
+
+    monkeypatch.setattr(figures, "ALL", {"table1": lambda out: figures.table_1(out, nz=20)})
+    out = tmp_path / "figs"
+    assert main(["figures", "--out", str(out), "--quiet"]) == 0
+    assert sorted(os.listdir(out)) == ["figures.json", "table1.png"]
+    record = json.loads((out / "figures.json").read_text())
+    rows = record["table1"]["rows"]
+    assert [r["experiment"] for r in rows] == [0.94, 1.3, 3.3]  # Table 1, experiments row
+    assert record["table1"]["png"] == str(out / "table1.png")
+    assert not [f for f in os.listdir(tmp_path) if f.startswith(".jaxflow")]

@@ -24,7 +24,7 @@ def test_section_4_4_penetration_for_nu_1e5(theta, penetration, t_c):
     assert abs(float(sol.t_c) - t_c) <= half_unit(t_c)
 
 
-def deep_layer(theta, nu, thickness=40.0, per_l=40, t_end=30.0):
+def deep_layer(theta, nu, thickness=80.0, per_l=40, t_end=30.0):
     """A layer (h - b0) = thickness * l deep, l = nu alpha1 / S (eq. 34), so that (35) holds."""
     scene = jf.Scene.from_degrees(theta, 26.0, rheology=jf.ConstantViscosity(nu))
     S = float(scene.source_term)
@@ -42,7 +42,8 @@ def test_scale_laws_36(theta, nu, record_property):
     # dimensionless problem of section 4.3 has no parameter left under (35), so every (theta, nu)
     # must give the same constants. The paper prints two figures; we allow one unit of the last
     # figure (0.01), which covers rounding and truncation. Measured (l/dZ = 40, converged to
-    # 3e-4): 0.155 and 0.429.
+    # 3e-4): 0.155 and 0.429. The layer is 80 l deep so that the free surface does not yet act on
+    # the interface over the window [10, 30] tau where b'_inf is measured.
     #
     # b'_inf: in a deep layer the interface settles to the speed of a travelling wave
     # U = f(Z - c t), f'' + c f' = 1, f(0) = f'(0) = 0, f' -> 1 (the far field keeps the initial
@@ -53,7 +54,7 @@ def test_scale_laws_36(theta, nu, record_property):
     t, b = np.asarray(sol.t), np.asarray(sol.b)
     c_t = float(sol.t_c) / tau
     c_b = (2 * ell - float(sol.b_min)) / ell
-    window = (t > 10 * tau) & (t < 25 * tau)
+    window = (t > 10 * tau) & (t < 30 * tau)
     c_v = np.polyfit(t[window], b[window], 1)[0] * ALPHA1 / S
     record_property("scale_constants", (c_t, c_b, c_v))
     print(f"theta {theta}, nu {nu}: t_c {c_t:.4f}, penetration {c_b:.4f}, b'_inf {c_v:.4f}")

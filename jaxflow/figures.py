@@ -1,0 +1,214 @@
+"""The model curves of the paper's Figures 5, 10, 11, 12, 13 and Table 1, recomputed.
+
+Each ``figure_*`` function runs the simulations, draws a PNG into ``out`` and returns the numbers
+it plotted (JSON-ready). Experimental points are drawn only where the repository holds real
+experimental numbers: the stopping times of Table 1. The measured curves of Figures 2 and 3 are not
+available here, and every figure says so.
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+
+import numpy as np
+
+import jaxflow as jf
+from jaxflow import paper
+
+SLOPES = (19.0, 22.0, 24.0)
+PROFILES = {"linear": jf.LinearProfile(), "exponential": jf.ExponentialProfile(),
+            "bagnold": jf.BagnoldProfile()}
+NO_CURVES = "measured b(t), U(Z) of Figs. 2-3 not in this repository"
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _scene(theta, profile="linear", nu=None):
+    rheology = jf.Inviscid() if nu is None else jf.ConstantViscosity(nu)
+    return jf.Scene.from_degrees(theta, 26.0, profile=PROFILES[profile], rheology=rheology)
+
+
+def _curve(sol, stride=None):
+    t, b = np.asarray(sol.t), np.asarray(sol.b)
+    stride = stride or max(1, len(t) // 800)
+    keep = np.r_[0:len(t):stride, len(t) - 1]
+    return {"t": t[keep].tolist(), "b": b[keep].tolist(),
+            "t_stop": _finite(sol.t_stop), "t_c": float(sol.t_c), "b_min": float(sol.b_min)}
+
+
+def _finite(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _experimental_stops(ax, slopes=SLOPES, h=0.02):
+    for k, theta in enumerate(slopes):
+        ax.plot(paper.TABLE1_EXPERIMENT_T_STOP[theta], h, "k*", ms=9,
+                label="experiment t_stop (Table 1)" if k == 0 else None)
+
+
+def _save(fig, out, name):
+    path = pathlib.Path(out) / f"{name}.png"
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
+    return str(path)
+
+
+def figure_5(out, nz=200):
+    """Inviscid b(t) (eq. 16) for the three initial profiles and three slopes."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharey=True, constrained_layout=True)
+    data = {}
+    for ax, name in zip(axes, PROFILES, strict=True):
+        for k, theta in enumerate(SLOPES):
+            sol = jf.simulate(_scene(theta, name), nz=nz)
+            data[f"{name}/{theta:g}"] = _curve(sol)
+            ax.plot(sol.t, sol.b, color=f"C{k}", label=f"θ = {theta:g}°")
+        _experimental_stops(ax)
+        ax.set_title(f"Fig. 5: inviscid, {name} profile", fontsize=10)
+        ax.set_xlabel("t [s]")
+    axes[0].set_ylabel("b [m]")
+    axes[0].legend(fontsize=8, title=NO_CURVES, title_fontsize=7)
+    return {"png": _save(fig, out, "figure05"), "curves": data}
+
+
+def figure_10(out, nz=200):
+    """b(t) with constant viscosity, linear profile: nu = 1e-5, 5e-5, 1e-4 m^2/s."""
+    plt = _plt()
+    nus = (1e-5, 5e-5, 1e-4)
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharey=True, constrained_layout=True)
+    data = {}
+    for ax, nu in zip(axes, nus, strict=True):
+        for k, theta in enumerate(SLOPES):
+            sol = jf.simulate(_scene(theta, nu=nu), nz=nz)
+            data[f"{nu:g}/{theta:g}"] = _curve(sol)
+            ax.plot(sol.t, sol.b, color=f"C{k}", label=f"θ = {theta:g}°")
+        _experimental_stops(ax)
+        ax.set_title(f"Fig. 10: ν = {nu:g} m²/s", fontsize=10)
+        ax.set_xlabel("t [s]")
+    axes[0].set_ylabel("b [m]")
+    axes[0].legend(fontsize=8, title=NO_CURVES, title_fontsize=7)
+    return {"png": _save(fig, out, "figure10"), "curves": data}
+
+
+SNAPSHOTS = {19.0: (0.0, 0.1, 0.2, 0.3, 0.4), 24.0: (0.0, 0.25, 0.5, 0.75, 1.0)}
+
+
+def _profiles_panel(ax, sol, title):
+    Z = np.asarray(sol.Z)
+    out = []
+    for ts, u in zip(np.asarray(sol.snapshot_times), np.asarray(sol.U), strict=True):
+        ax.plot(u, Z, label=f"t = {ts:g} s")
+        out.append({"t": float(ts), "U": np.asarray(u).tolist()})
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("U [m/s]")
+    return {"Z": Z.tolist(), "profiles": out}
+
+
+def figure_11(out, nz=200):
+    """U(Z) at several times, linear profile: nu = 5e-5 and 1e-4 m^2/s at 19 and 24 deg."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.8), sharey=True, constrained_layout=True)
+    data = {}
+    panels = [(nu, theta) for nu in (5e-5, 1e-4) for theta in (19.0, 24.0)]
+    for ax, (nu, theta) in zip(axes, panels, strict=True):
+        sol = jf.simulate(_scene(theta, nu=nu), nz=nz, snapshots=SNAPSHOTS[theta])
+        data[f"{nu:g}/{theta:g}"] = _profiles_panel(
+            ax, sol, f"Fig. 11: ν = {nu:g} m²/s, θ = {theta:g}°")
+    axes[0].set_ylabel("Z [m]")
+    for ax in axes:
+        ax.legend(fontsize=7)
+    axes[0].text(0.02, 0.98, NO_CURVES, transform=axes[0].transAxes, fontsize=7, va="top")
+    return {"png": _save(fig, out, "figure11"), "profiles": data}
+
+
+def figure_12(out, nz=200):
+    """nu = 5e-5: U(Z) at 24 deg and b(t) for exponential and Bagnold initial profiles."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.8), constrained_layout=True)
+    data = {}
+    for i, name in enumerate(("exponential", "bagnold")):
+        sol = jf.simulate(_scene(24.0, name, 5e-5), nz=nz, snapshots=SNAPSHOTS[24.0])
+        data[f"{name}/profiles"] = _profiles_panel(axes[2 * i], sol,
+                                                   f"Fig. 12: {name}, θ = 24°")
+        axes[2 * i].set_ylabel("Z [m]")
+        axes[2 * i].legend(fontsize=7)
+        ax = axes[2 * i + 1]
+        for k, theta in enumerate(SLOPES):
+            s = jf.simulate(_scene(theta, name, 5e-5), nz=nz)
+            data[f"{name}/{theta:g}"] = _curve(s)
+            ax.plot(s.t, s.b, color=f"C{k}", label=f"θ = {theta:g}°")
+        _experimental_stops(ax)
+        ax.set_title(f"Fig. 12: {name}, ν = 5e-5 m²/s", fontsize=10)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("b [m]")
+        ax.legend(fontsize=7, title=NO_CURVES, title_fontsize=6)
+    return {"png": _save(fig, out, "figure12"), "curves": data}
+
+
+def figure_13(out, nz=100, nus=None):
+    """t_stop(nu = 0) / t_stop(nu) against nu (log scale), linear profile; fitted exponent of
+    t_stop(0) - t_stop(nu) ~ nu^p for each slope (the paper reads p close to 1/4)."""
+    plt = _plt()
+    nus = np.geomspace(1e-6, 1e-3, 10) if nus is None else np.asarray(nus)
+    fig, ax = plt.subplots(figsize=(5.5, 4), constrained_layout=True)
+    data = {"nu": nus.tolist()}
+    for k, theta in enumerate(SLOPES):
+        t0 = float(jf.analytic.stopping_time(_scene(theta)))
+        stops = np.array([float(jf.simulate(_scene(theta, nu=float(nu)), nz=nz).t_stop)
+                          for nu in nus])
+        fit = nus >= 1e-5
+        p = float(np.polyfit(np.log(nus[fit]), np.log(t0 - stops[fit]), 1)[0])
+        data[f"{theta:g}"] = {"t_stop_inviscid": t0, "t_stop": stops.tolist(),
+                              "ratio": (t0 / stops).tolist(), "exponent_1e-5_1e-3": p}
+        ax.semilogx(nus, t0 / stops, "o-", color=f"C{k}",
+                    label=f"θ = {theta:g}°: t0 − t ∝ ν^{p:.2f}")
+    ax.set_xlabel("ν [m²/s]")
+    ax.set_ylabel("t_stop(ν=0) / t_stop(ν)")
+    ax.set_title("Fig. 13 (exponent fitted over ν ≥ 1e-5)", fontsize=10)
+    ax.legend(fontsize=8)
+    return {"png": _save(fig, out, "figure13"), **data}
+
+
+def table_1(out, nz=200):
+    """Table 1: inviscid t_stop (eq. 17) and the experiments, with the viscous model for context."""
+    plt = _plt()
+    rows = []
+    for theta in SLOPES:
+        inviscid = float(jf.analytic.stopping_time(_scene(theta)))
+        viscous = float(jf.simulate(_scene(theta, nu=5e-5), nz=nz).t_stop)
+        rows.append({"theta_deg": theta, "inviscid_model": inviscid,
+                     "inviscid_paper": paper.TABLE1_INVISCID_T_STOP[theta],
+                     "experiment": paper.TABLE1_EXPERIMENT_T_STOP[theta],
+                     "viscous_nu_5e-5": viscous})
+    fig, ax = plt.subplots(figsize=(7.5, 1.8))
+    ax.axis("off")
+    cells = [[f"{r['theta_deg']:g}°", f"{r['inviscid_model']:.3f}", f"{r['inviscid_paper']:g}",
+              f"{r['experiment']:g}", f"{r['viscous_nu_5e-5']:.3f}"] for r in rows]
+    ax.table(cellText=cells, loc="center",
+             colLabels=["θ", "inviscid (jaxflow)", "inviscid (Table 1)", "experiment (Table 1)",
+                        "ν = 5e-5 (jaxflow)"])
+    ax.set_title("Table 1: stopping time t_stop [s], linear initial profile", fontsize=10)
+    return {"png": _save(fig, out, "table1"), "rows": rows}
+
+
+ALL = {"figure05": figure_5, "figure10": figure_10, "figure11": figure_11,
+       "figure12": figure_12, "figure13": figure_13, "table1": table_1}
+
+
+def make_all(out, log=print):
+    """Every figure into ``out``; returns {name: numbers}."""
+    pathlib.Path(out).mkdir(parents=True, exist_ok=True)
+    results = {}
+    for name, make in ALL.items():
+        log(f"jaxflow figures: {name} ...")
+        results[name] = make(out)
+    return results
