@@ -18,6 +18,7 @@ from jaxflow.profiles import ExponentialProfile as ExponentialProfile  # noqa: E
 from jaxflow.profiles import LinearProfile as LinearProfile  # noqa: E402
 from jaxflow.rheology import ConstantViscosity as ConstantViscosity  # noqa: E402
 from jaxflow.rheology import Inviscid as Inviscid  # noqa: E402
+from jaxflow.rheology import MuI as MuI  # noqa: E402
 from jaxflow.scene import Scene as Scene  # noqa: E402
 from jaxflow.scene import source_term as source_term  # noqa: E402
 from jaxflow.simulate import simulate as simulate  # noqa: E402
@@ -28,6 +29,6 @@ from jaxflow.timegrid import plan as plan  # noqa: E402
 __version__ = "0.1.0"
 
 __all__ = [
-    "BagnoldProfile", "ConstantViscosity", "ExponentialProfile", "Inviscid", "LinearProfile",
+    "BagnoldProfile", "ConstantViscosity", "ExponentialProfile", "Inviscid", "LinearProfile", "MuI",
     "Plan", "Scene", "Solution", "analytic", "plan", "simulate", "source_term",
 ]

@@ -26,8 +26,14 @@ def stopping_time(scene):
 
 
 def interface(scene, t):
-    """b(t) [m]: the root of U^0(b) = S t (eq. 16), equal to h from t_stop on."""
+    """b(t) [m]: the root of U^0(b) = S t (eq. 16), equal to h from t_stop on.
+
+    With S < 0 (theta > delta) no static layer can exist (eq. 11): b = 0 for t > 0, the whole
+    layer moving as U^0 - S t. With S = 0 nothing changes: b = b0.
+    """
     S = scene.source_term
-    u = jnp.clip(S * jnp.asarray(t), 0.0, scene.surface_velocity)
+    t = jnp.asarray(t)
+    u = jnp.clip(S * t, 0.0, scene.surface_velocity)
     b = scene.profile.inverse(u, scene.b0, scene.h)
-    return jnp.where(S * t >= scene.surface_velocity, scene.h, b)
+    b = jnp.where(S * t >= scene.surface_velocity, scene.h, b)
+    return jnp.where((S < 0.0) & (t > 0.0), 0.0, b)

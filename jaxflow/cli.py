@@ -78,7 +78,7 @@ def build_parser():
     s.add_argument("--json", metavar="PATH", help="write the results as JSON")
     s.add_argument("--plot", metavar="PATH", help="write b(t) and U(Z) as a PNG")
     s.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
-    f = sub.add_parser("figures", help="recompute the paper's Figures 5, 10-13 and Table 1")
+    f = sub.add_parser("figures", help="recompute the paper's Figures 5, 10-16 and Table 1")
     f.add_argument("--out", default="figures", help="output folder (figures)")
     f.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     return parser
@@ -96,10 +96,12 @@ def scene_from_args(args):
                            unit="deg")
     validation.check_range("nu", args.nu, 0.0, unit="m^2/s")
     if args.rheology == "mu-i":
-        raise ValueError("rheology = 'mu-i' is not available yet (planned: section 4.5)")
+        validation.check_range("mu2-deg", args.mu2_deg, args.delta, 90.0, low_open=True,
+                               high_open=True, unit="deg (mu2 must exceed mu_s = tan delta)")
     profile = {"linear": jf.LinearProfile, "exponential": jf.ExponentialProfile,
                "bagnold": jf.BagnoldProfile}[args.profile]()
-    rheology = jf.Inviscid() if args.rheology == "inviscid" else jf.ConstantViscosity(args.nu)
+    rheology = {"inviscid": jf.Inviscid, "constant": lambda: jf.ConstantViscosity(args.nu),
+                "mu-i": lambda: jf.MuI(mu2=math.tan(math.radians(args.mu2_deg)))}[args.rheology]()
     return jf.Scene.from_degrees(args.theta, args.delta, h=args.h, b0=args.b0, profile=profile,
                                  rheology=rheology)
 
@@ -139,7 +141,6 @@ def run_simulate(args, log):
         + (f"{t_stop:.4g} s" if math.isfinite(t_stop) else "not stopped") +
         f", b_min = {float(sol.b_min):.4g} m at t_c = {float(sol.t_c):.4g} s")
     record = {"scheme": sol.scheme, "scene": scene.to_dict(), **sol.to_dict(), "wall_time_s": wall}
-    record["scene"]["rheology"]["mu2_deg"] = args.mu2_deg if args.rheology == "mu-i" else None
     record["units"] = {"t": "s", "b": "m", "Z": "m", "U": "m/s", "t_stop": "s", "t_c": "s",
                        "b_min": "m", "angles": "deg", "nu": "m^2/s", "wall_time_s": "s"}
     pending = []

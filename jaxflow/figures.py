@@ -1,4 +1,4 @@
-"""The model curves of the paper's Figures 5, 10, 11, 12, 13 and Table 1, recomputed.
+"""The model curves of the paper's Figures 5, 10-16 and Table 1, recomputed.
 
 Each ``figure_*`` function runs the simulations, draws a PNG into ``out`` and returns the numbers
 it plotted (JSON-ready). Experimental points are drawn only where the repository holds real
@@ -31,8 +31,9 @@ def _plt():
     return plt
 
 
-def _scene(theta, profile="linear", nu=None):
-    rheology = jf.Inviscid() if nu is None else jf.ConstantViscosity(nu)
+def _scene(theta, profile="linear", nu=None, rheology=None):
+    if rheology is None:
+        rheology = jf.Inviscid() if nu is None else jf.ConstantViscosity(nu)
     return jf.Scene.from_degrees(theta, 26.0, profile=PROFILES[profile], rheology=rheology)
 
 
@@ -200,8 +201,62 @@ def table_1(out, nz=200):
     return {"png": _save(fig, out, "table1"), "rows": rows}
 
 
+def figure_14(out, nz=200):
+    """b(t) with the mu(I) rheology (section 4.5, mu2 = tan 28 deg), linear profile."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.5, 4), constrained_layout=True)
+    data = {}
+    for k, theta in enumerate(SLOPES):
+        sol = jf.simulate(_scene(theta, rheology=jf.MuI()), nz=nz)
+        data[f"{theta:g}"] = _curve(sol)
+        ax.plot(sol.t, sol.b, color=f"C{k}", label=f"θ = {theta:g}°")
+    _experimental_stops(ax)
+    ax.set_title("Fig. 14: μ(I), μ2 = tan 28°", fontsize=10)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("b [m]")
+    ax.legend(fontsize=8, title=NO_CURVES, title_fontsize=7)
+    return {"png": _save(fig, out, "figure14"), "curves": data}
+
+
+def figure_15(out, nz=200):
+    """U(Z) at several times with the mu(I) rheology, linear profile, 19 and 24 deg."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.8), sharey=True, constrained_layout=True)
+    data = {}
+    for ax, theta in zip(axes, (19.0, 24.0), strict=True):
+        sol = jf.simulate(_scene(theta, rheology=jf.MuI()), nz=nz, snapshots=SNAPSHOTS[theta])
+        data[f"{theta:g}"] = _profiles_panel(ax, sol, f"Fig. 15: μ(I), θ = {theta:g}°")
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("Z [m]")
+    axes[0].text(0.02, 0.98, NO_CURVES, transform=axes[0].transAxes, fontsize=7, va="top")
+    return {"png": _save(fig, out, "figure15"), "profiles": data}
+
+
+def figure_16(out, nz=200):
+    """22 deg: inviscid, constant nu = 5e-5 and mu(I): b(t) and U(Z) at t = 0.5 s."""
+    plt = _plt()
+    fig, (ax_b, ax_u) = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
+    data = {}
+    cases = (("inviscid", jf.Inviscid()), ("constant ν = 5e-5", jf.ConstantViscosity(5e-5)),
+             ("μ(I)", jf.MuI()))
+    for k, (label, rheology) in enumerate(cases):
+        sol = jf.simulate(_scene(22.0, rheology=rheology), nz=nz, snapshots=(0.5,))
+        data[label] = {**_curve(sol), "Z": np.asarray(sol.Z).tolist(),
+                       "U_0.5": np.asarray(sol.U[0]).tolist()}
+        ax_b.plot(sol.t, sol.b, color=f"C{k}", label=label)
+        ax_u.plot(sol.U[0], sol.Z, color=f"C{k}", label=label)
+    ax_b.plot(paper.TABLE1_EXPERIMENT_T_STOP[22.0], 0.02, "k*", ms=9,
+              label="experiment t_stop (Table 1)")
+    ax_b.set(xlabel="t [s]", ylabel="b [m]", title="Fig. 16 (left): θ = 22°")
+    ax_u.set(xlabel="U [m/s]", ylabel="Z [m]", title="Fig. 16 (right): t = 0.5 s")
+    ax_b.legend(fontsize=8, title=NO_CURVES, title_fontsize=7)
+    ax_u.legend(fontsize=8)
+    return {"png": _save(fig, out, "figure16"), "cases": data}
+
+
 ALL = {"figure05": figure_5, "figure10": figure_10, "figure11": figure_11,
-       "figure12": figure_12, "figure13": figure_13, "table1": table_1}
+       "figure12": figure_12, "figure13": figure_13, "figure14": figure_14,
+       "figure15": figure_15, "figure16": figure_16, "table1": table_1}
 
 
 def make_all(out, log=print):

@@ -7,15 +7,21 @@ Every member answers the same three questions, so that a scheme never branches o
   g cos(theta) (h - Z), section 4.5).
 * ``viscosity_bound(scene)``: an upper bound of the kinematic viscosity nu [m^2/s] over the whole
   run, used for the explicit time step (CFL condition, eq. 30). It must not depend on the solution.
-* ``interface_curvature(scene)``: the constant C0 [1/(m s)] of eq. (32), the curvature of U at the
-  interface, nu d2U/dZ2 = S there (eq. 7), so C0 = S / nu.
-
-The mu(I) law of section 4.5 joins this family in a later release.
+* ``interface_curvature(scene, depth)``: C0 [1/(m s)] of eq. (32), the curvature of U at an
+  interface lying ``depth`` [m] below the free surface: d/dZ (nu dU/dZ) = S there and dU/dZ = 0
+  (eq. 7), so C0 = S / nu(interface).
 """
 
 from __future__ import annotations
 
+import jax.numpy as jnp
+
 from jaxflow._pytree import pytree_dataclass
+
+
+def _safe_sqrt(x):
+    positive = x > 0.0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
 
 
 @pytree_dataclass
@@ -45,8 +51,61 @@ class ConstantViscosity:
     def viscosity_bound(self, scene):
         return self.nu
 
-    def interface_curvature(self, scene):
+    def interface_curvature(self, scene, depth):
         return scene.source_term / self.nu
 
 
-RHEOLOGIES = {r.name: r for r in (Inviscid, ConstantViscosity)}
+@pytree_dataclass
+class MuI:
+    """The mu(I) law of section 4.5 as a pressure- and rate-dependent viscosity.
+
+    mu(I) = mu_s + (mu2 - mu_s) I / (I + I0) (eq. 42), I = d |dU/dZ| / sqrt(phi p) (eqs. 40, 44),
+    p = g cos(theta) (h - Z) the hydrostatic pressure divided by the density, and the flux
+    Phi = (mu(I) - mu_s) p (eqs. 41, 44) written as
+
+        Phi = (mu2 - mu_s) p d dU/dZ / (d |dU/dZ| + I0 sqrt(phi p)),
+
+    which is finite everywhere: Phi = 0 at the free surface (p = 0, so no top condition is needed),
+    and at zero shear (the static layer, I = 0) eq. (39)'s 0/0 has the finite limit
+    nu0(p) = (mu2 - mu_s) d sqrt(p / phi) / I0, the largest viscosity at that depth.
+    mu2: friction coefficient at large I (tan 28 deg in the paper); I0: 0.279; d: grain diameter
+    [m], 7e-4; phi: volume fraction, 0.62. mu_s = tan(delta) comes from the scene.
+
+    Time step: nu <= nu0(p) <= nu0 at the bed, a bound that does not depend on the solution, so the
+    CFL condition 2 nu_max dt <= dZ^2 (section 4.5) is planned once. C0 of eq. (32): S / nu0 at the
+    interface's depth (the shear vanishes there); the projection scheme evaluates it at the
+    previous recorded interface position, at least one cell below the surface (and this method
+    never below h/1000, where nu0 would vanish).
+    """
+
+    mu2: float = 0.5317094316614788  # tan(28 deg)
+    I0: float = 0.279
+    d: float = 7e-4
+    phi: float = 0.62
+
+    name = "mu-i"
+
+    def _pressure(self, depth, scene):
+        return scene.g * jnp.cos(scene.theta) * jnp.maximum(depth, 0.0)
+
+    def flux(self, dUdZ, depth, scene):
+        p = self._pressure(depth, scene)
+        denom = self.d * jnp.abs(dUdZ) + self.I0 * _safe_sqrt(self.phi * p)
+        ok = denom > 0.0
+        return jnp.where(ok, (self.mu2 - scene.mu_s) * p * self.d * dUdZ
+                         / jnp.where(ok, denom, 1.0), 0.0)
+
+    def zero_shear_viscosity(self, depth, scene):
+        """nu0 [m^2/s], the I -> 0 limit of eq. (39) at ``depth`` [m] below the surface."""
+        p = self._pressure(depth, scene)
+        return (self.mu2 - scene.mu_s) * self.d * _safe_sqrt(p / self.phi) / self.I0
+
+    def viscosity_bound(self, scene):
+        return self.zero_shear_viscosity(scene.h, scene)
+
+    def interface_curvature(self, scene, depth):
+        depth = jnp.maximum(depth, scene.h / 1000.0)
+        return scene.source_term / self.zero_shear_viscosity(depth, scene)
+
+
+RHEOLOGIES = {r.name: r for r in (Inviscid, ConstantViscosity, MuI)}

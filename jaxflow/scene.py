@@ -20,7 +20,7 @@ from jaxflow.profiles import (
     LinearProfile,
     surface_velocity,
 )
-from jaxflow.rheology import ConstantViscosity, Inviscid
+from jaxflow.rheology import ConstantViscosity, Inviscid, MuI
 
 GRAVITY = 9.81  # m/s^2, the value used in the paper
 
@@ -44,7 +44,8 @@ class Scene:
     theta: slope angle [rad]; delta: friction angle [rad], mu_s = tan(delta);
     h: layer thickness [m]; b0: initial thickness of the static layer [m], 0 <= b0 < h;
     profile: initial velocity profile (:mod:`jaxflow.profiles`);
-    rheology: :class:`~jaxflow.rheology.Inviscid` or :class:`~jaxflow.rheology.ConstantViscosity`;
+    rheology: :class:`~jaxflow.rheology.Inviscid`, :class:`~jaxflow.rheology.ConstantViscosity` or
+    :class:`~jaxflow.rheology.MuI`; theta > delta is allowed (S < 0: no static layer, eq. 11);
     g: gravitational acceleration [m/s^2].
     """
 
@@ -94,8 +95,11 @@ class Scene:
             "g": float(self.g),
             "profile": {"kind": self.profile.name, **_numbers(self.profile)},
             "rheology": {"kind": self.rheology.name, **_numbers(self.rheology)},
+            "mu_s": float(self.mu_s),
             "source_term": float(self.source_term),
         }
+        if isinstance(self.rheology, MuI):
+            out["rheology"]["mu2_deg"] = math.degrees(math.atan(float(self.rheology.mu2)))
         return out
 
 
@@ -114,24 +118,29 @@ def validate(scene: Scene) -> Scene:
             return validation.check_range(name, value, *args, **kwargs)
         return None
 
-    theta = check("theta", _degrees(scene.theta), 0.0, 90.0, low_open=True, high_open=True,
+    check("theta", _degrees(scene.theta), 0.0, 90.0, low_open=True, high_open=True,
                   unit="deg")
     delta = check("delta", _degrees(scene.delta), 0.0, 90.0, low_open=True, high_open=True,
                   unit="deg")
     h = check("h", scene.h, 0.0, low_open=True, unit="m")
     check("b0", scene.b0, 0.0, h if h is not None else math.inf, high_open=True, unit="m")
     check("g", scene.g, 0.0, low_open=True, unit="m/s^2")
-    if theta is not None and delta is not None and theta >= delta:
-        raise ValueError(
-            f"theta = {theta:g} deg must be below delta = {delta:g} deg: a static layer needs "
-            "theta < delta (eq. 11); theta >= delta is not available yet"
-        )
     if not isinstance(scene.profile, (LinearProfile, ExponentialProfile, BagnoldProfile)):
         raise ValueError(f"profile = {scene.profile!r} is not a jaxflow profile")
     for f in dataclasses.fields(scene.profile):
         check(f.name, getattr(scene.profile, f.name), 0.0, low_open=True)
     if isinstance(scene.rheology, ConstantViscosity):
         check("nu", scene.rheology.nu, 0.0, unit="m^2/s")
+    elif isinstance(scene.rheology, MuI):
+        r = scene.rheology
+        mu_s = math.tan(math.radians(delta)) if delta is not None else 0.0
+        mu2 = check("mu2", r.mu2, mu_s, low_open=True)
+        if mu2 is not None:
+            check("mu2_deg", math.degrees(math.atan(mu2)), delta or 0.0, 90.0, low_open=True,
+                  high_open=True, unit="deg (must exceed delta)")
+        check("I0", r.I0, 0.0, low_open=True)
+        check("d", r.d, 0.0, low_open=True, unit="m")
+        check("phi", r.phi, 0.0, 1.0, low_open=True)
     elif not isinstance(scene.rheology, Inviscid):
         raise ValueError(f"rheology = {scene.rheology!r} is not a jaxflow rheology")
     return scene

@@ -75,15 +75,22 @@ def choose_scheme(scene, requested: str):
     if requested == "auto":
         if inviscid:
             return "analytic", "auto: inviscid scene, exact solution eqs. (15)-(17)"
-        return "projection", "auto: viscous scene, projection scheme eqs. (28)-(32)"
+        if isinstance(scene.rheology, ConstantViscosity):
+            return "projection", "auto: constant viscosity, projection scheme eqs. (28)-(32)"
+        return "projection", ("auto: mu(I) rheology, conservative projection scheme "
+                              "eqs. (43)-(45)")
     if requested == "analytic" and not inviscid:
-        raise ValueError(
-            f"scheme = 'analytic' needs an inviscid scene (nu = 0); got rheology "
-            f"'{scene.rheology.name}' with nu = {float(scene.rheology.nu):g} m^2/s"
-        )
+        raise ValueError(f"scheme = 'analytic' needs an inviscid scene (nu = 0); got rheology "
+                         f"'{scene.rheology.name}'")
     if requested in ("projection", "moving-interface") and inviscid:
         raise ValueError(f"scheme = '{requested}' needs nu > 0; valid range nu in (0, inf) m^2/s "
                          "(use scheme 'analytic' for an inviscid scene)")
+    if requested == "moving-interface" and not isinstance(scene.rheology, ConstantViscosity):
+        raise ValueError(f"scheme = 'moving-interface' supports rheology 'constant' only; got "
+                         f"'{scene.rheology.name}'")
+    if requested == "moving-interface" and float(scene.source_term) <= 0.0:
+        raise ValueError("scheme = 'moving-interface' tracks a static layer, which needs "
+                         "theta < delta (eq. 11); use scheme 'projection'")
     return requested, f"requested: {requested}"
 
 

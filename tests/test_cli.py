@@ -19,7 +19,7 @@ def test_default_run_writes_json_and_plot(tmp_path):
     assert KEYS <= set(record)
     assert record["scheme"] == "projection"
     assert record["scene"]["theta_deg"] == pytest.approx(22.0)
-    assert record["scene"]["rheology"] == {"kind": "constant", "nu": 5e-5, "mu2_deg": None}
+    assert record["scene"]["rheology"] == {"kind": "constant", "nu": 5e-5}
     assert len(record["t"]) == len(record["b"]) and record["t"][0] == 0.0
     assert isinstance(record["t_stop"], float) and 0.5 < record["t_stop"] < 1.4
     assert all(set(p) == {"t", "Z", "U"} and len(p["Z"]) == 50 for p in record["profiles"])
@@ -37,6 +37,16 @@ def test_inviscid_auto_runs_the_exact_solution_and_snapshots_are_honoured(tmp_pa
     assert record["t_stop"] == pytest.approx(0.789, abs=1e-3)  # Table 1: 0.79 s
 
 
+def test_mu_i_run_records_its_rheology(tmp_path):
+    out = tmp_path / "mui.json"
+    assert main(["simulate", "--rheology", "mu-i", "--mu2-deg", "29", "--nz", "40",
+                 "--json", str(out), "--quiet"]) == 0
+    record = json.loads(out.read_text())
+    assert record["scheme"] == "projection" and "mu(I)" in record["reason"]
+    assert record["scene"]["rheology"]["kind"] == "mu-i"
+    assert record["scene"]["rheology"]["mu2_deg"] == pytest.approx(29.0)
+
+
 def test_a_run_that_does_not_stop_reports_null(tmp_path):
     out = tmp_path / "short.json"
     assert main(["simulate", "--nz", "20", "--t-end", "0.1", "--json", str(out), "--quiet"]) == 0
@@ -51,7 +61,8 @@ def test_a_run_that_does_not_stop_reports_null(tmp_path):
     (["--theta", "nan"], "theta = nan is not finite"),
     (["--theta", "abc"], "argument --theta: invalid float value: 'abc'"),
     (["--profile", "parabolic"], "argument --profile: invalid choice: 'parabolic'"),
-    (["--rheology", "mu-i"], "rheology = 'mu-i' is not available yet"),
+    (["--rheology", "mu-i", "--mu2-deg", "25"],
+     "mu2-deg = 25 is out of range; valid range (26, 90)"),
     (["--scheme", "moving-interface", "--dt-max", "0"], "dt_max = 0 is out of range"),
     (["--scheme", "moving-interface", "--rheology", "inviscid"],
      "scheme = 'moving-interface' needs nu > 0"),

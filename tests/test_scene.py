@@ -32,7 +32,6 @@ def test_source_term_eq14_at_the_paper_values():
     (dict(rheology=jf.ConstantViscosity(-1e-5)),
      "nu = -1e-05 is out of range; valid range [0, inf)"),
     (dict(profile=jf.LinearProfile(alpha1=0.0)), "alpha1 = 0 is out of range"),
-    (dict(theta_deg=27.0), "theta = 27 deg must be below delta = 26 deg"),
     (dict(theta_deg=float("inf")), "theta = inf is not finite"),
 ])
 def test_invalid_inputs_raise_one_line_value_errors(kwargs, fragment):
@@ -75,3 +74,14 @@ def test_planning_under_a_transformation_explains_what_to_do():
     with pytest.raises(ValueError, match="build the plan first"):
         jax.grad(lambda nu: jf.simulate(
             scene.replace(rheology=jf.ConstantViscosity(nu))).b[-1])(5e-5)
+
+
+def test_theta_above_delta_has_no_static_layer():
+    # Eq. (11): for theta > delta (S < 0) the whole layer flows, b = 0 for t > 0, and it never
+    # stops; the moving-interface scheme, which tracks a static layer, refuses such a scene.
+    for rheology in (jf.Inviscid(), jf.ConstantViscosity(5e-5), jf.MuI(mu2=0.6)):
+        sol = jf.simulate(jf.Scene.from_degrees(27.0, 26.0, rheology=rheology), nz=20, t_end=0.2)
+        assert float(sol.b[0]) == 0.005 and float(abs(sol.b[1:]).max()) == 0.0
+        assert float(sol.t_stop) == float("inf")
+    with pytest.raises(ValueError, match="needs theta < delta"):
+        jf.simulate(jf.Scene.from_degrees(27.0, 26.0), scheme="moving-interface")

@@ -74,8 +74,15 @@ def solve(scene, plan):
     Z = cell_centres(h, nz, dtype)
     depth = h - jnp.arange(nz + 1, dtype=dtype) * dz  # h - Z_{j+1/2}, faces j = 0..nz
     S = scene.source_term
-    C0 = resolved_curvature(scene.rheology.interface_curvature(scene),
-                            scene.profile.interface_shear(scene.b0, h), dz)
+    shear0 = scene.profile.interface_shear(scene.b0, h)
+
+    def locate_interface(U, b_prev):
+        """b from U with C0 at the previous interface's depth; b = 0 when S <= 0 (eq. 11)."""
+        C0 = resolved_curvature(rheology.interface_curvature(scene, jnp.maximum(h - b_prev, dz)),
+                                shear0, dz)
+        flowing = S > 0.0
+        b = interface(U, h, jnp.where(flowing, C0, 1.0))
+        return jnp.where(flowing, b, 0.0)
     rheology = scene.rheology
     interface = INTERFACES[plan.interface]
 
@@ -93,13 +100,15 @@ def solve(scene, plan):
         return (jnp.maximum(U_half, 0.0), n + 1, t_stop, buf), None
 
     def record(carry, slots):
-        carry, _ = jax.lax.scan(step, carry, slots)
-        return carry, interface(carry[0], h, C0)
+        state, b_prev = carry
+        state, _ = jax.lax.scan(step, state, slots)
+        b = locate_interface(state[0], b_prev)
+        return (state, b), b
 
     U0 = scene.initial_velocity(Z)
-    carry = (U0, jnp.zeros((), dtype), jnp.full((), jnp.inf, dtype), jnp.zeros((n_rows, nz), dtype))
+    state = (U0, jnp.zeros((), dtype), jnp.full((), jnp.inf, dtype), jnp.zeros((n_rows, nz), dtype))
     xs = jnp.asarray(slot_of_step.reshape(plan.n_records, every))
-    (U_end, _, t_stop, buf), b = jax.lax.scan(record, carry, xs)
+    ((U_end, _, t_stop, buf), _), b = jax.lax.scan(record, (state, scene.b0), xs)
     if final_row >= 0:
         buf = buf.at[final_row].set(U_end)
 
