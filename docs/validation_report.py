@@ -17,6 +17,8 @@ import time
 import numpy as np
 
 import jaxflow as jf
+from jaxflow.convergence import fitted_order as order
+from jaxflow.convergence import rms_difference
 
 HERE = pathlib.Path(__file__).resolve().parent
 OUT = HERE / "validation"
@@ -25,15 +27,8 @@ PROFILES = {"linear": jf.LinearProfile(), "exponential": jf.ExponentialProfile()
             "bagnold": jf.BagnoldProfile()}
 
 
-def rms(sol_a, sol_b, t_max, n=2000):
-    tt = np.linspace(0.0, t_max, n)
-    a = np.interp(tt, np.asarray(sol_a.t), np.asarray(sol_a.b))
-    b = np.interp(tt, np.asarray(sol_b.t), np.asarray(sol_b.b))
-    return float(np.sqrt(np.mean((a - b) ** 2)))
-
-
-def order(x, err):
-    return float(-np.polyfit(np.log(x), np.log(err), 1)[0])
+def rms(sol_a, sol_b, t_max):
+    return rms_difference(sol_a.t, sol_a.b, sol_b.t, sol_b.b, t_max)
 
 
 def scene(theta, nu, profile="linear"):

@@ -107,10 +107,15 @@ def scene_from_args(args):
 
 
 def _atomic_write(path, write):
-    """Call write(tmp_path), then rename onto ``path``; nothing is left behind on failure."""
+    """Call write(tmp_path) next to ``path`` and return tmp; nothing is left behind on failure."""
+    if os.path.isdir(path):
+        raise ValueError(f"output path {path!r} is a folder")
     directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".jaxflow-", suffix=".tmp")
+    try:
+        os.makedirs(directory, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=directory, prefix=".jaxflow-", suffix=".tmp")
+    except OSError as err:
+        raise ValueError(f"cannot write {path!r}: {err.strerror}") from None
     os.close(fd)
     try:
         write(tmp)
@@ -126,6 +131,9 @@ def run_simulate(args, log):
     import jaxflow as jf
     from jaxflow.plotting import plot_solution
 
+    for path in (args.json, args.plot):
+        if path and os.path.isdir(path):
+            raise ValueError(f"output path {path!r} is a folder")
     scene = scene_from_args(args)
     plan = jf.plan(scene, scheme=args.scheme, nz=args.nz, t_end=args.t_end,
                    snapshots=args.snapshots, courant=args.courant, record_every=args.record_every,
@@ -148,7 +156,7 @@ def run_simulate(args, log):
         if args.json:
             def dump(tmp):
                 with open(tmp, "w") as f:
-                    json.dump(record, f, indent=1)
+                    json.dump(record, f, indent=1, allow_nan=False)
             pending.append((_atomic_write(args.json, dump), args.json))
         if args.plot:
             title = (f"theta = {args.theta:g} deg, delta = {args.delta:g} deg, {args.profile}, "
@@ -156,12 +164,14 @@ def run_simulate(args, log):
                                                  if args.rheology == "constant" else ""))
             pending.append((_atomic_write(args.plot, lambda tmp: plot_solution(sol, tmp, title)),
                             args.plot))
+        for tmp, final in pending:
+            os.replace(tmp, final)
     except BaseException:
         for tmp, _ in pending:
-            os.unlink(tmp)
+            if os.path.exists(tmp):
+                os.unlink(tmp)
         raise
-    for tmp, final in pending:
-        os.replace(tmp, final)
+    for _, final in pending:
         log(f"jaxflow: wrote {final}")
     return 0
 

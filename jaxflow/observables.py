@@ -16,7 +16,8 @@ def cell_centres(h, nz, dtype=None):
     return (jnp.arange(nz, dtype=dtype) + 0.5) * (h / nz)
 
 
-def _safe_sqrt(x):
+def safe_sqrt(x):
+    """sqrt with a finite (zero) derivative at 0: the double-where pattern."""
     positive = x > 0.0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
 
@@ -47,7 +48,7 @@ def interface_position_eq32(U, h, C0):
     above = U >= 0.5 * C0 * dz**2
     k = jnp.where(jnp.any(above), jnp.argmax(above), nz - 1)
     Zk = (k + 0.5) * dz
-    b = jnp.maximum(Zk - _safe_sqrt(2.0 * U[k] / C0), 0.0)
+    b = jnp.maximum(Zk - safe_sqrt(2.0 * U[k] / C0), 0.0)
     return jnp.where(jnp.any(U > 0.0), b, h)
 
 
@@ -94,8 +95,27 @@ def interface_position(U, h, C0):
     Z = (jnp.arange(nz, dtype=U.dtype) + 0.5) * dz
     psi = _ramp(U / (0.5 * C0 * dz**2))
     w = jnp.diff(psi, prepend=0.0)
-    b_j = Z - _safe_sqrt(2.0 * U / C0)
-    return jnp.clip(jnp.sum(w * b_j) + (1.0 - psi[-1]) * h, 0.0, h)
+    b_j = Z - safe_sqrt(2.0 * U / C0)
+    b = jnp.sum(w * b_j) + (1.0 - psi[-1]) * h
+    b = jnp.maximum(b, resting_floor(U, h, 0.5 * C0 * dz**2))
+    return jnp.clip(b, 0.0, h)
+
+
+def resting_floor(U, h, threshold):
+    """A lower bound for the interface from the cells that are (nearly) at rest [m].
+
+    U >= 0 increases with Z, so the interface lies above the cells at rest. Counting a cell as at
+    rest with weight 1 - s(U_j / threshold), s a C^1 smoothstep from 0 to 1, gives a count n that
+    varies continuously as cells start moving; the floor is (n - 3/2) dZ. On the parabola of
+    eq. (7) with the threshold of eq. (32), the cells below the threshold are those within one cell
+    of the interface, so the floor stays a cell or more below b and does not act. It acts where
+    the parabola has not formed (early in a run, or as theta -> delta where it is wider than the
+    layer), and there it stops b from dropping towards the bed.
+    """
+    nz = U.shape[-1]
+    x = jnp.clip(U / threshold, 0.0, 1.0)
+    resting = jnp.sum(1.0 - x * x * (3.0 - 2.0 * x))
+    return (resting - 1.5) * (h / nz)
 
 
 INTERFACES = {
@@ -136,3 +156,24 @@ def lowest_interface(t, b):
     t_c = t1 + shift
     b_min = b1 + jnp.where(ok, slope * shift + a * shift**2, 0.0)
     return t_c, jnp.maximum(b_min, 0.0)
+
+
+def threshold_height(U, h, u_threshold):
+    """Lowest height [m] where U(Z) reaches ``u_threshold`` [m/s] (linear between cell centres).
+
+    The experiments defined the interface this way, with a 1 cm/s threshold (section 3.3).
+    U is taken as 0 at the bed and constant above the last centre (dU/dZ = 0 at Z = h); if the
+    threshold is never reached, h. Continuous in U for a profile increasing in Z.
+    """
+    nz = U.shape[-1]
+    dz = h / nz
+    Zn = jnp.concatenate([jnp.zeros(1, U.dtype), (jnp.arange(nz, dtype=U.dtype) + 0.5) * dz,
+                          jnp.full(1, h, U.dtype)])
+    Un = jnp.concatenate([jnp.zeros(1, U.dtype), U, U[-1:]])
+    above = Un >= u_threshold
+    k = jnp.clip(jnp.argmax(above), 1, nz + 1)
+    lo, hi = Un[k - 1], Un[k]
+    step = hi - lo
+    frac = jnp.clip((u_threshold - lo) / jnp.where(step > 0.0, step, 1.0), 0.0, 1.0)
+    z = Zn[k - 1] + frac * (Zn[k] - Zn[k - 1])
+    return jnp.where(jnp.any(above), z, h)

@@ -17,11 +17,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from jaxflow._pytree import pytree_dataclass
-
-
-def _safe_sqrt(x):
-    positive = x > 0.0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+from jaxflow.observables import safe_sqrt
 
 
 @pytree_dataclass
@@ -90,7 +86,7 @@ class MuI:
 
     def flux(self, dUdZ, depth, scene):
         p = self._pressure(depth, scene)
-        denom = self.d * jnp.abs(dUdZ) + self.I0 * _safe_sqrt(self.phi * p)
+        denom = self.d * jnp.abs(dUdZ) + self.I0 * safe_sqrt(self.phi * p)
         ok = denom > 0.0
         return jnp.where(ok, (self.mu2 - scene.mu_s) * p * self.d * dUdZ
                          / jnp.where(ok, denom, 1.0), 0.0)
@@ -98,7 +94,7 @@ class MuI:
     def zero_shear_viscosity(self, depth, scene):
         """nu0 [m^2/s], the I -> 0 limit of eq. (39) at ``depth`` [m] below the surface."""
         p = self._pressure(depth, scene)
-        return (self.mu2 - scene.mu_s) * self.d * _safe_sqrt(p / self.phi) / self.I0
+        return (self.mu2 - scene.mu_s) * self.d * safe_sqrt(p / self.phi) / self.I0
 
     def viscosity_bound(self, scene):
         return self.zero_shear_viscosity(scene.h, scene)

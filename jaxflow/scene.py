@@ -129,6 +129,11 @@ def validate(scene: Scene) -> Scene:
         raise ValueError(f"profile = {scene.profile!r} is not a jaxflow profile")
     for f in dataclasses.fields(scene.profile):
         check(f.name, getattr(scene.profile, f.name), 0.0, low_open=True)
+    u_top = scene.surface_velocity
+    if validation.is_concrete(u_top) and not math.isfinite(float(u_top)):
+        raise ValueError(f"the {scene.profile.name} initial profile overflows: U0(h) = "
+                         f"{float(u_top)} m/s for h = {float(scene.h):g} m; reduce h or its "
+                         "coefficients")
     if isinstance(scene.rheology, ConstantViscosity):
         check("nu", scene.rheology.nu, 0.0, unit="m^2/s")
     elif isinstance(scene.rheology, MuI):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import jax
+
 from jaxflow import timegrid
 from jaxflow.scene import validate
 from jaxflow.schemes import SOLVERS
@@ -21,18 +23,13 @@ def simulate(scene, *, plan=None, **settings):
     if plan is None:
         try:
             plan = timegrid.plan(scene, **settings)
-        except (TypeError, AttributeError) as err:
-            if "Tracer" in type(err).__name__ or "concret" in str(err).lower():
-                raise ValueError(_TRACED) from None
-            raise
-        except Exception as err:  # a ConcretizationTypeError: planning needs concrete values
-            if "Concretization" in type(err).__name__:
-                raise ValueError(_TRACED) from None
-            raise
+        except jax.errors.ConcretizationTypeError:
+            raise ValueError(_TRACED) from None
     elif settings:
         raise ValueError(f"pass either plan= or solver settings, not both (got {sorted(settings)})")
     else:
         validate(scene)
+        timegrid.check_plan(scene, plan)
     return SOLVERS[plan.scheme](scene, plan)
 
 

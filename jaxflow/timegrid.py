@@ -27,7 +27,7 @@ MAX_TIME = 100.0  # s: longest default run; a layer still moving then reports t_
 MIN_STEPS = 400  # time steps at least, so that b(t) is resolved even when the CFL step is large
 ANALYTIC_RECORDS = 1000  # samples of the exact b(t)
 DT0 = 1e-4  # s: first (and largest) step of the moving-interface scheme, section 4.1
-MI_SPARE_STEPS = 20_000  # moving-interface steps allowed beyond t_end / dt_max (CFL-limited end)
+MAX_STEPS = 5_000_000  # a longer projection run is refused (memory for b(t), and hours of CPU)
 SCHEMES = ("auto", "analytic", "projection", "moving-interface")
 DTYPES = ("float64", "float32")
 INTERFACE_CHOICES = ("continuous", "eq32", "eq31")
@@ -94,6 +94,23 @@ def choose_scheme(scene, requested: str):
     return requested, f"requested: {requested}"
 
 
+def check_plan(scene, plan):
+    """Refuse a plan made for another kind of scene (a plan is only checked structurally)."""
+    rheology = type(scene.rheology).__name__
+    if plan.scheme == "analytic" and rheology not in ("Inviscid", "ConstantViscosity"):
+        raise ValueError(f"plan.scheme = 'analytic' cannot run a {rheology} scene")
+    if plan.scheme == "analytic" and rheology == "ConstantViscosity":
+        nu = scene.rheology.nu
+        if validation.is_concrete(nu) and float(nu) != 0.0:
+            raise ValueError(f"plan.scheme = 'analytic' was made for an inviscid scene; this one "
+                             f"has nu = {float(nu):g} m^2/s (plan again with jaxflow.plan)")
+    if plan.scheme in ("projection", "moving-interface") and rheology == "Inviscid":
+        raise ValueError(f"plan.scheme = '{plan.scheme}' cannot run an inviscid scene")
+    if plan.scheme == "moving-interface" and rheology != "ConstantViscosity":
+        raise ValueError(f"plan.scheme = 'moving-interface' supports rheology 'constant' only; "
+                         f"got {rheology}")
+
+
 def plan(scene, *, scheme="auto", nz=200, t_end=None, snapshots=None, courant=0.9,
          record_every=1, dtype="float64", interface="continuous", dt_max=DT0) -> Plan:
     """Fix the scheme, grid and time steps for a concrete, validated scene.
@@ -122,15 +139,20 @@ def plan(scene, *, scheme="auto", nz=200, t_end=None, snapshots=None, courant=0.
         extra_steps = 0
     if snapshots is None:
         snapshots = tuple(f * t_end for f in (0.0, 0.25, 0.5, 0.75))
-    snapshots = tuple(
-        validation.check_range("snapshot time", s, 0.0, t_end, unit="s") for s in snapshots
-    )
+
+    def checked(snapshots, end):
+        return tuple(validation.check_range("snapshot time", s, 0.0, end, unit="s")
+                     for s in snapshots)
 
     if chosen == "moving-interface":
         dt_max = validation.check_range("dt_max", dt_max, 0.0, low_open=True, unit="s")
+        # The CFL-limited end of the run moves b by at most a fraction dY of h - b per step: about
+        # nY ln(nY) / courant steps; twice that, plus the steps of dt_max, is the budget.
+        spare = math.ceil(2.0 * nz * math.log(nz) / courant) + 10_000
         return Plan(
-            scheme=chosen, reason=reason, nz=nz, n_steps=math.ceil(t_end / dt_max) + MI_SPARE_STEPS,
-            dt=dt_max, record_every=1, snapshot_times=snapshots, dtype=dtype, courant=courant,
+            scheme=chosen, reason=reason, nz=nz, n_steps=math.ceil(t_end / dt_max) + spare,
+            dt=dt_max, record_every=1, snapshot_times=checked(snapshots, t_end), dtype=dtype,
+            courant=courant,
             interface="tracked", t_end=t_end,
         )
     dz = float(scene.h) / nz
@@ -140,12 +162,18 @@ def plan(scene, *, scheme="auto", nz=200, t_end=None, snapshots=None, courant=0.
         n_steps = max(math.ceil(t_end / dt_cfl), MIN_STEPS)
     else:
         n_steps = ANALYTIC_RECORDS
+    if n_steps > MAX_STEPS:
+        raise ValueError(
+            f"nu_max = {nu_max:g} m^2/s with nz = {nz} needs {n_steps} time steps of "
+            f"{dt_cfl:.3g} s (CFL condition, eq. 30) to reach t_end = {t_end:g} s; at most "
+            f"{MAX_STEPS} are allowed: use fewer cells or a shorter t_end")
     n_steps = record_every * math.ceil(n_steps / record_every)
     dt = t_end / n_steps
     if extra_steps:
         n_steps += extra_steps * record_every
     return Plan(
         scheme=chosen, reason=reason, nz=nz, n_steps=n_steps, dt=dt, record_every=record_every,
-        snapshot_times=snapshots, dtype=dtype, courant=2.0 * nu_max * dt / dz**2,
+        snapshot_times=checked(snapshots, n_steps * dt), dtype=dtype,
+        courant=2.0 * nu_max * dt / dz**2,
         interface=interface, t_end=n_steps * dt,
     )

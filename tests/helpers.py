@@ -1,6 +1,11 @@
-"""Shared test utilities: central finite differences and log-log slope fits."""
+"""Shared test utilities: central finite differences, and the package's convergence tools."""
 
 import numpy as np
+
+from jaxflow.convergence import (
+    fitted_order,  # noqa: F401
+    rms_difference,
+)
 
 
 def central_difference(f, x, rel_step):
@@ -9,13 +14,6 @@ def central_difference(f, x, rel_step):
     return (np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2.0 * e)
 
 
-def fitted_order(sizes, errors):
-    """Slope p of log(error) = -p log(size) + c, by least squares."""
-    slope, _ = np.polyfit(np.log(np.asarray(sizes, float)), np.log(np.asarray(errors, float)), 1)
-    return -slope
-
-
 def rms_on(t_ref, b_ref, t, b, t_max, n=2000):
-    """rms of b - b_ref over [0, t_max], both interpolated linearly on n points."""
-    tt = np.linspace(0.0, t_max, n)
-    return float(np.sqrt(np.mean((np.interp(tt, t, b) - np.interp(tt, t_ref, b_ref)) ** 2)))
+    """rms of b - b_ref over [0, t_max]."""
+    return rms_difference(t_ref, b_ref, t, b, t_max, n)

@@ -110,3 +110,12 @@ def test_figures_command_writes_pngs_and_json_atomically(tmp_path, monkeypatch):
     assert [r["experiment"] for r in rows] == [0.94, 1.3, 3.3]  # Table 1, experiments row
     assert record["table1"]["png"] == str(out / "table1.png")
     assert not [f for f in os.listdir(tmp_path) if f.startswith(".jaxflow")]
+
+
+def test_unwritable_output_is_one_line_and_leaves_nothing(tmp_path, capsys):
+    folder = tmp_path / "out"
+    folder.mkdir()
+    assert run(["simulate", "--nz", "20", "--json", str(folder)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is a folder" in err[0]
+    assert os.listdir(folder) == [] and sorted(os.listdir(tmp_path)) == ["out"]

@@ -101,3 +101,12 @@ def test_profiles_agree_with_the_projection_scheme():
     mi = jf.simulate(scene, scheme="moving-interface", nz=200, snapshots=(0.3,))
     pr = jf.simulate(scene, nz=200, snapshots=(0.3,))
     assert np.abs(np.asarray(mi.U) - np.asarray(pr.U)).max() < 0.01
+
+
+def test_a_layer_thinner_than_a_cell_still_takes_time_to_stop():
+    # b0 within one cell of h: the run ends at once, but t_stop is the time for the top to
+    # decelerate at the rate S (the maximum-principle bound), not 0.
+    scene = jf.Scene.from_degrees(22.0, 26.0, b0=0.0199, rheology=jf.ConstantViscosity(5e-5))
+    sol = jf.simulate(scene, scheme="moving-interface", nz=200)
+    bound = float(jf.analytic.stopping_time(scene))
+    assert 0.0 < float(sol.t_stop) <= bound * (1 + 1e-12)

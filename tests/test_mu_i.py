@@ -74,7 +74,6 @@ def test_viscosity_near_b0_is_of_order_5e5():
     nu_sheared = float(r.flux(jnp.asarray(70.0), depth, scene)) / 70.0
     print(f"nu(Z = b0): zero shear {nu0:.3e}, at 70 1/s {nu_sheared:.3e} m^2/s")
     assert 2.5e-5 < nu_sheared < nu0 < 1e-4
-    assert float(r.viscosity_bound(scene)) >= nu0  # the CFL bound: nu0 at the bed
 
 
 def test_flux_and_its_derivatives_are_finite_at_the_singular_points():

@@ -83,7 +83,8 @@ def test_homogeneity_of_section_4_3():
 def test_figure_13_stopping_time_reduction(record_property):
     # t_stop(nu=0) - t_stop(nu) against nu: the paper reads "close to nu^(1/4)" off Figure 13.
     # We fit the exponent over nu in [1e-5, 1e-3] at 22 deg and report it; asserted: viscosity
-    # always shortens the run and the exponent lies in (0, 1) (a power law, sublinear).
+    # always shortens the run, and the exponent is within 0.1 of 1/4 (read off a log-log figure,
+    # "close to" cannot mean better than that). Measured: 0.256.
     nus = np.array([1e-5, 3e-5, 1e-4, 3e-4, 1e-3])
     scene = jf.Scene.from_degrees(22.0, 26.0, rheology=jf.Inviscid())
     t0 = float(jf.analytic.stopping_time(scene))
@@ -95,4 +96,4 @@ def test_figure_13_stopping_time_reduction(record_property):
     record_property("figure13_exponent", exponent)
     print(f"t_stop(0) - t_stop(nu) ~ nu^{exponent:.3f} for nu in [1e-5, 1e-3]")
     assert all(g > 0 for g in gaps)
-    assert 0.0 < exponent < 1.0
+    assert abs(exponent - 0.25) <= 0.1

@@ -82,6 +82,24 @@ def test_theta_above_delta_has_no_static_layer():
     for rheology in (jf.Inviscid(), jf.ConstantViscosity(5e-5), jf.MuI(mu2=0.6)):
         sol = jf.simulate(jf.Scene.from_degrees(27.0, 26.0, rheology=rheology), nz=20, t_end=0.2)
         assert float(sol.b[0]) == 0.005 and float(abs(sol.b[1:]).max()) == 0.0
+        assert float(sol.b_min) == 0.0 and float(sol.t_c) > 0.0
         assert float(sol.t_stop) == float("inf")
     with pytest.raises(ValueError, match="needs theta < delta"):
         jf.simulate(jf.Scene.from_degrees(27.0, 26.0), scheme="moving-interface")
+
+
+def test_a_plan_for_another_kind_of_scene_is_refused():
+    viscous = jf.Scene.from_degrees(22.0, 26.0)
+    inviscid = viscous.replace(rheology=jf.Inviscid())
+    with pytest.raises(ValueError, match="made for an inviscid scene"):
+        jf.simulate(viscous, plan=jf.plan(inviscid))
+    with pytest.raises(ValueError, match="supports rheology 'constant' only"):
+        jf.simulate(viscous.replace(rheology=jf.MuI()),
+                    plan=jf.plan(viscous, scheme="moving-interface", nz=20))
+
+
+def test_overflowing_profile_and_runaway_step_counts_are_refused():
+    with pytest.raises(ValueError, match="initial profile overflows"):
+        jf.simulate(jf.Scene.from_degrees(22.0, 26.0, h=6.0, profile=jf.ExponentialProfile()))
+    with pytest.raises(ValueError, match="CFL condition, eq. 30"):
+        jf.simulate(jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(1e3)))

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxflow import analytic
-from jaxflow.observables import cell_centres
+from jaxflow.observables import cell_centres, lowest_interface
 from jaxflow.solution import Solution
 
 
@@ -21,12 +21,14 @@ def solve(scene, plan):
     ts = jnp.asarray(plan.snapshot_times, dtype=dtype)
     t_stop = analytic.stopping_time(scene)
     t_stop = jnp.where(t_stop <= plan.t_end, t_stop, jnp.inf)
+    b = analytic.interface(scene, t)
+    t_c, b_min = lowest_interface(t, b)  # b0 at t = 0 when S >= 0 (eq. 9: b never drops)
     return Solution(
         t=t,
-        b=analytic.interface(scene, t),
+        b=b,
         t_stop=t_stop,
-        t_c=jnp.zeros((), dtype),  # with nu = 0 the interface never drops (eq. 9): b_min = b0
-        b_min=jnp.asarray(scene.b0, dtype),
+        t_c=t_c,
+        b_min=b_min,
         Z=Z,
         snapshot_times=ts,
         U=analytic.velocity(scene, ts[:, None], Z[None, :]),

@@ -105,8 +105,10 @@ def _run(scene, plan):
         at_rest = up & ~reaches
         stopping = thin | at_rest
         t_rest = t + jnp.minimum(dt, jnp.max(U) / S)
-        t_thin = t + L / jnp.where(bdot_prev > 0.0, bdot_prev, jnp.inf)
-        t_rest = jnp.where(thin, jnp.minimum(t_thin, t + dt), t_rest)
+        rising = bdot_prev > 0.0
+        t_thin = jnp.where(rising, t + L / jnp.where(rising, bdot_prev, 1.0),
+                           t + jnp.max(U) / S)  # no interface speed yet: the top decelerates at S
+        t_rest = jnp.where(thin, t_thin, t_rest)
         t_new = t + dt
         b_new = jnp.where(stopping, h, b_new)
         U_new = jnp.where(stopping, 0.0, U_new)
@@ -154,9 +156,10 @@ def solve(scene, plan):
     n, t, t_stop, snaps, ts, bs, cfl_max, z = jax.device_get(_run(scene, plan))
     n = int(n)
     if not np.isfinite(t_stop) and t < plan.t_end:
-        raise RuntimeError(
-            f"moving-interface scheme: {plan.n_steps} steps reached at t = {float(t):.4g} s "
-            f"before t_end = {plan.t_end:.4g} s; raise dt_max or shorten the run")
+        raise ValueError(
+            f"moving-interface scheme: the step budget ({plan.n_steps} steps) ran out at "
+            f"t = {float(t):.4g} s before t_end = {plan.t_end:.4g} s; use fewer cells (nz) or a "
+            "shorter t_end")
     t_rec, b_rec = ts[: n + 1], bs[: n + 1]
     t_c, b_min = lowest_interface(jnp.asarray(t_rec), jnp.asarray(b_rec))
     return Solution(

@@ -1,0 +1,152 @@
+"""Campaigns: which data set, which rheology, which parameters are free (see calibration/README)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+
+from jaxflow.calibrate.data import SCENE_KEYS, load_dataset
+from jaxflow.calibrate.tomlcheck import Located
+
+FREE = {"constant": ("nu", "delta_deg"), "mu-i": ("delta_deg", "mu2_deg")}
+UNITS = {"nu": "m^2/s", "delta_deg": "deg", "mu2_deg": "deg"}
+DEFAULT_DELTA_DEG = 26.0
+
+
+@dataclasses.dataclass(frozen=True)
+class FreeParameter:
+    name: str
+    initial: float
+    low: float
+    high: float
+
+    @property
+    def log_scale(self):
+        """nu spans decades: it is optimised in log space."""
+        return self.name == "nu"
+
+
+@dataclasses.dataclass(frozen=True)
+class Campaign:
+    path: str
+    dataset: object
+    rheology: str
+    scheme: str
+    nz: int
+    courant: float
+    free: tuple
+    fixed: dict
+    steps: int
+    tolerance: float
+
+    @property
+    def names(self):
+        return tuple(p.name for p in self.free)
+
+
+def load_campaign(path) -> Campaign:
+    """Read and validate a campaign TOML; raise ValueError naming the file and line."""
+    toml = Located(path)
+    doc = toml.data
+    toml.check_keys(doc, ("campaign", "parameters", "fixed", "optimizer"), "the campaign file")
+    head = doc.get("campaign")
+    if not isinstance(head, dict):
+        toml.fail("campaign", "the campaign file needs a [campaign] table")
+    toml.check_keys(head, ("dataset", "rheology", "scheme", "nz", "courant", "description"),
+                    "[campaign]")
+    if not isinstance(head.get("dataset"), str):
+        toml.fail("campaign", "[campaign] needs 'dataset', the data set folder (relative to "
+                  "this file)")
+    folder = (pathlib.Path(path).parent / head["dataset"]).resolve()
+    try:
+        dataset = load_dataset(folder)
+    except ValueError as err:
+        raise ValueError(f"{toml.where('dataset')}: data set {head['dataset']!r}: {err}") from None
+    rheology = head.get("rheology", "constant")
+    if rheology not in FREE:
+        toml.fail("rheology", f"rheology = {rheology!r} is not one of: constant, mu-i")
+    scheme = head.get("scheme", "projection")
+    if scheme != "projection":
+        toml.fail("scheme", f"scheme = {scheme!r}: calibration needs gradients, which only the "
+                  "projection scheme gives (the moving-interface scheme is a reference)")
+    nz = head.get("nz", 200)
+    if isinstance(nz, bool) or not isinstance(nz, int) or not 4 <= nz <= 100_000:
+        toml.fail("nz", f"nz = {nz!r} must be an integer in [4, 100000]")
+    courant = toml.number(head, "courant", "[campaign]", 0.0, 1.0, required=False, default=0.9,
+                          low_open=True)
+
+    params = doc.get("parameters", {})
+    if not params:
+        toml.fail("parameters", "[parameters] must name at least one free parameter")
+    toml.check_keys(params, FREE[rheology], f"[parameters] (rheology {rheology})")
+    fixed = dict(doc.get("fixed", {}))
+    toml.check_keys(fixed, SCENE_KEYS, "[fixed]")
+    free = []
+    for name, spec in params.items():
+        line = toml.line_of(name)
+        if not isinstance(spec, dict):
+            toml.fail(name, f"{name} must be {{ initial = ..., bounds = [low, high] }}")
+        toml.check_keys(spec, ("initial", "bounds"), f"parameter {name}", line - 1)
+        bounds = spec.get("bounds")
+        if (not isinstance(bounds, list) or len(bounds) != 2
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                           and math.isfinite(v) for v in bounds)):
+            toml.fail(name, f"{name}: bounds must be [low, high], two finite numbers")
+        low, high = float(bounds[0]), float(bounds[1])
+        if not low < high:
+            toml.fail(name, f"{name}: bounds [{low:g}, {high:g}] must have low < high")
+        if name == "nu" and low <= 0.0:
+            toml.fail(name, f"nu: lower bound {low:g} must be > 0 m^2/s (it is fitted in log "
+                      "space)")
+        if name != "nu" and not (0.0 < low and high < 90.0):
+            toml.fail(name, f"{name}: bounds [{low:g}, {high:g}] must lie in (0, 90) deg")
+        initial = toml.number(spec, "initial", f"parameter {name}", after=line - 1)
+        if not low < initial < high:
+            toml.fail(name, f"{name}: initial = {initial:g} {UNITS[name]} is not strictly "
+                      f"inside its bounds [{low:g}, {high:g}]")
+        if name in fixed:
+            toml.fail(name, f"{name} is both free ([parameters]) and fixed ([fixed])")
+        free.append(FreeParameter(name, initial, low, high))
+
+    optimizer = doc.get("optimizer", {})
+    toml.check_keys(optimizer, ("steps", "tolerance"), "[optimizer]")
+    steps = optimizer.get("steps", 100)
+    if isinstance(steps, bool) or not isinstance(steps, int) or not 0 <= steps <= 100_000:
+        toml.fail("steps", f"steps = {steps!r} must be an integer in [0, 100000]")
+    tolerance = toml.number(optimizer, "tolerance", "[optimizer]", 0.0, 1.0, required=False,
+                            default=1e-9, low_open=True)
+
+    campaign = Campaign(path=str(path), dataset=dataset, rheology=rheology, scheme=scheme,
+                        nz=nz, courant=courant, free=tuple(free), fixed=fixed, steps=steps,
+                        tolerance=tolerance)
+    _check_friction(toml, campaign)
+    return campaign
+
+
+def _check_friction(toml, c):
+    """A static layer needs theta < delta at every slope (eq. 11), and mu(I) needs mu2 > mu_s."""
+    steepest = max(c.dataset.slopes)
+    free = {p.name: p for p in c.free}
+    if "delta_deg" in free:
+        low = free["delta_deg"].low
+        if low <= steepest:
+            toml.fail("delta_deg", f"delta_deg: lower bound {low:g} deg is at or below the data "
+                      f"set's steepest slope {steepest:g} deg; a static layer needs delta > theta "
+                      "(eq. 11)")
+        delta_high = free["delta_deg"].high
+    else:
+        delta = float(c.fixed.get("delta_deg", c.dataset.scene.get("delta_deg",
+                                                                    DEFAULT_DELTA_DEG)))
+        if delta <= steepest:
+            toml.fail("delta_deg", f"delta_deg = {delta:g} deg is at or below the data set's "
+                      f"steepest slope {steepest:g} deg (eq. 11)")
+        delta_high = delta
+    if c.rheology == "mu-i":
+        if "mu2_deg" in free:
+            low = free["mu2_deg"].low
+        else:
+            low = float(c.fixed.get("mu2_deg", c.dataset.scene.get("mu2_deg", 28.0)))
+        if low <= delta_high:
+            toml.fail("mu2_deg", f"mu2_deg: {low:g} deg must exceed every delta_deg allowed "
+                      f"({delta_high:g} deg): mu(I) needs mu2 > mu_s (eq. 42)")

@@ -1,0 +1,224 @@
+"""Data sets: a folder with ``manifest.toml`` and two-column CSV files (see data/README.md).
+
+Loading checks everything a digitiser or a typo can get wrong (missing file, header, units out of
+any physical range, non-monotonic times or depths, NaN) and names the file and line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+
+import numpy as np
+
+from jaxflow.calibrate.tomlcheck import Located
+
+SCENE_KEYS = ("h", "b0", "initial_profile", "alpha1", "alpha2", "beta", "alpha3", "g",
+              "delta_deg", "nu", "mu2_deg", "I0", "d", "phi")
+PROFILES = ("linear", "exponential", "bagnold")
+MAX_TIME = 1000.0  # s: anything later is taken for a unit error
+MAX_SPEED = 50.0  # m/s: likewise
+
+
+@dataclasses.dataclass(frozen=True)
+class InterfaceObservation:
+    """b(t) at one slope [s, m]; ``threshold`` [m/s] if b is defined by a velocity threshold."""
+
+    theta_deg: float
+    t: np.ndarray
+    b: np.ndarray
+    sigma: float
+    threshold: float | None
+    file: str
+
+
+@dataclasses.dataclass(frozen=True)
+class VelocityObservation:
+    """U(Z) at one slope and time [m, m/s]."""
+
+    theta_deg: float
+    time: float
+    Z: np.ndarray
+    U: np.ndarray
+    sigma: float
+    file: str
+
+
+@dataclasses.dataclass(frozen=True)
+class StoppingTimeObservation:
+    theta_deg: float
+    value: float
+    sigma: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Dataset:
+    name: str
+    source: str
+    synthetic: bool
+    scene: dict
+    interface: tuple
+    velocity: tuple
+    stopping_time: tuple
+    facts: tuple
+    path: str
+
+    @property
+    def slopes(self):
+        return sorted({o.theta_deg for o in (*self.interface, *self.velocity,
+                                             *self.stopping_time)})
+
+    @property
+    def n_observations(self):
+        return (sum(len(o.t) for o in self.interface) + sum(len(o.Z) for o in self.velocity)
+                + len(self.stopping_time))
+
+
+def read_two_columns(path, header, ranges):
+    """Rows of a CSV with the given two-name header; ``ranges`` = ((lo, hi), (lo, hi)).
+
+    Blank lines and lines starting with # are skipped. Each value must be finite and in range.
+    """
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: file not found")
+    rows, seen_header = [], False
+    for number, raw in enumerate(path.read_text().splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        cells = [c.strip() for c in line.split(",")]
+        if not seen_header:
+            if [c.lower() for c in cells] != [name.lower() for name in header]:
+                raise ValueError(f"{path}:{number}: header must be '{','.join(header)}', found "
+                                 f"'{line}' (add a header line to a digitiser export)")
+            seen_header = True
+            continue
+        if len(cells) != 2:
+            raise ValueError(f"{path}:{number}: expected 2 values, found {len(cells)}")
+        values = []
+        for name, cell, (lo, hi) in zip(header, cells, ranges, strict=True):
+            try:
+                v = float(cell)
+            except ValueError:
+                raise ValueError(f"{path}:{number}: {name} = {cell!r} is not a number") from None
+            if not math.isfinite(v):
+                raise ValueError(f"{path}:{number}: {name} = {cell} is not finite")
+            if not lo <= v <= hi:
+                raise ValueError(f"{path}:{number}: {name} = {v:g} is outside [{lo:g}, {hi:g}] "
+                                 "(check the units: s, m, m/s)")
+            values.append(v)
+        if rows and values[0] <= rows[-1][0]:
+            raise ValueError(f"{path}:{number}: {header[0]} = {values[0]:g} does not increase "
+                             f"(previous {rows[-1][0]:g})")
+        rows.append(values)
+    if not seen_header:
+        raise ValueError(f"{path}: empty file, header '{','.join(header)}' expected")
+    if not rows:
+        raise ValueError(f"{path}: no data rows after the header")
+    data = np.asarray(rows, dtype=float)
+    return data[:, 0], data[:, 1]
+
+
+def load_dataset(folder) -> Dataset:
+    """Read and validate a data set folder; raise ValueError naming the file and line."""
+    folder = pathlib.Path(folder)
+    if not folder.is_dir():
+        raise ValueError(f"{folder}: data set folder not found")
+    toml = Located(folder / "manifest.toml")
+    doc = toml.data
+    toml.check_keys(doc, ("dataset", "scene", "interface", "velocity", "stopping_time", "fact"),
+                    "manifest.toml")
+    head = doc.get("dataset")
+    if not isinstance(head, dict):
+        toml.fail("dataset", "manifest.toml needs a [dataset] table with name, source, synthetic")
+    toml.check_keys(head, ("name", "source", "synthetic", "description", "generator"),
+                    "[dataset]")
+    for key in ("name", "source"):
+        if not isinstance(head.get(key), str) or not head[key].strip():
+            toml.fail("dataset", f"[dataset] needs a non-empty '{key}' string")
+    if not isinstance(head.get("synthetic"), bool):
+        toml.fail("dataset", "[dataset] needs 'synthetic = true' or 'synthetic = false'")
+
+    scene = dict(doc.get("scene", {}))
+    toml.check_keys(scene, SCENE_KEYS, "[scene]")
+    h = toml.number(scene, "h", "[scene]", 0.0, 10.0, required=False, default=0.02,
+                    low_open=True)
+    if "b0" in scene:
+        toml.number(scene, "b0", "[scene]", 0.0, h)
+    if "initial_profile" in scene and scene["initial_profile"] not in PROFILES:
+        toml.fail("initial_profile", f"initial_profile = {scene['initial_profile']!r} is not "
+                  f"one of {', '.join(PROFILES)}")
+    for key in ("alpha1", "alpha2", "beta", "alpha3", "g", "nu", "I0", "d", "phi"):
+        if key in scene:
+            toml.number(scene, key, "[scene]", 0.0, math.inf, low_open=key != "nu")
+    for key in ("delta_deg", "mu2_deg"):
+        if key in scene:
+            toml.number(scene, key, "[scene]", 0.0, 90.0, low_open=True)
+
+    def entries(kind):
+        items = doc.get(kind, [])
+        if not isinstance(items, list):
+            toml.fail(kind, f"'{kind}' must be an array of tables [[{kind}]]")
+        return items
+
+    interface, velocity, stops = [], [], []
+    for k, item in enumerate(entries("interface")):
+        at = _nth_table_line(toml, "interface", k)
+        toml.check_keys(item, ("theta_deg", "file", "sigma", "threshold"), "[[interface]]", at)
+        theta = toml.number(item, "theta_deg", "[[interface]]", 0.0, 90.0, low_open=True, after=at)
+        sigma = toml.number(item, "sigma", "[[interface]]", 0.0, h, low_open=True, after=at)
+        threshold = toml.number(item, "threshold", "[[interface]]", 0.0, MAX_SPEED,
+                                required=False, low_open=True, after=at)
+        t, b = read_two_columns(folder / _file(toml, item, "interface", at), ("t", "b"),
+                                ((0.0, MAX_TIME), (0.0, h)))
+        interface.append(InterfaceObservation(theta, t, b, sigma, threshold, item["file"]))
+    for k, item in enumerate(entries("velocity")):
+        at = _nth_table_line(toml, "velocity", k)
+        toml.check_keys(item, ("theta_deg", "time", "file", "sigma"), "[[velocity]]", at)
+        theta = toml.number(item, "theta_deg", "[[velocity]]", 0.0, 90.0, low_open=True, after=at)
+        time = toml.number(item, "time", "[[velocity]]", 0.0, MAX_TIME, after=at)
+        sigma = toml.number(item, "sigma", "[[velocity]]", 0.0, MAX_SPEED, low_open=True,
+                            after=at)
+        Z, U = read_two_columns(folder / _file(toml, item, "velocity", at), ("Z", "U"),
+                                ((0.0, h), (-MAX_SPEED, MAX_SPEED)))
+        velocity.append(VelocityObservation(theta, time, Z, U, sigma, item["file"]))
+    for k, item in enumerate(entries("stopping_time")):
+        at = _nth_table_line(toml, "stopping_time", k)
+        toml.check_keys(item, ("theta_deg", "value", "sigma", "location"), "[[stopping_time]]",
+                        at)
+        theta = toml.number(item, "theta_deg", "[[stopping_time]]", 0.0, 90.0, low_open=True,
+                            after=at)
+        value = toml.number(item, "value", "[[stopping_time]]", 0.0, MAX_TIME, low_open=True,
+                            after=at)
+        sigma = toml.number(item, "sigma", "[[stopping_time]]", 0.0, MAX_TIME, low_open=True,
+                            after=at)
+        stops.append(StoppingTimeObservation(theta, value, sigma))
+    facts = tuple(entries("fact"))
+    for k, item in enumerate(facts):
+        toml.check_keys(item, ("quantity", "value", "unit", "location"), "[[fact]]",
+                        _nth_table_line(toml, "fact", k))
+    if not (interface or velocity or stops):
+        toml.fail("dataset", "the data set has no [[interface]], [[velocity]] or "
+                  "[[stopping_time]] observation")
+    return Dataset(name=head["name"], source=head["source"], synthetic=head["synthetic"],
+                   scene=scene, interface=tuple(interface), velocity=tuple(velocity),
+                   stopping_time=tuple(stops), facts=facts, path=str(folder))
+
+
+def _nth_table_line(toml, kind, k):
+    line = 0
+    for _ in range(k + 1):
+        found = toml.line_of(f"[[{kind}]]".strip("[]"), line)
+        if found is None:
+            return line
+        line = found
+    return line - 1 if line else 0
+
+
+def _file(toml, item, kind, at):
+    name = item.get("file")
+    if not isinstance(name, str) or not name:
+        toml.fail(kind, f"[[{kind}]] needs a 'file' naming its CSV", at)
+    return name

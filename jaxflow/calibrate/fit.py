@@ -1,0 +1,180 @@
+"""Fitting a campaign with Optax, its uncertainty, and checkpoints that survive a kill.
+
+Optimiser: L-BFGS with a zoom line search (``optax.lbfgs``). The misfit is a deterministic, smooth
+(piecewise) function of two or three parameters: a quasi-Newton method with a line search converges
+in tens of iterations without a learning rate to tune, where first-order methods such as Adam need
+hundreds of steps and a tuned step size. Gradients come from reverse mode through the scan.
+
+Convergence: the relative decrease of the misfit over a step falls below ``tolerance``, or the
+gradient in the unconstrained variables falls below 1e-10 in norm.
+
+Uncertainty: Gauss-Newton. With J the Jacobian of the weighted residuals with respect to the
+parameters in physical units (forward mode, one column per parameter), the covariance is
+(J^T J)^{-1}, exact for a linear model and Gaussian errors whose sigmas are right; the reduced
+chi-square is reported next to it. A singular J^T J means a combination of parameters the data do
+not constrain: the record says so and gives the null direction.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+import sys
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxflow.calibrate.model import Misfit
+
+GRADIENT_TOLERANCE = 1e-10
+
+
+def _atomic_write_bytes(path, write):
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".jaxflow-", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path, record):
+    def dump(tmp):
+        with open(tmp, "w") as f:
+            json.dump(record, f, indent=1)
+    _atomic_write_bytes(path, dump)
+
+
+def uncertainty(misfit, values):
+    """(standard errors, correlation, null direction or None, J) at ``values`` (physical)."""
+    J = np.asarray(jax.jacfwd(misfit.residuals_physical)(jnp.asarray(values)))
+    JTJ = J.T @ J
+    w, V = np.linalg.eigh(JTJ)
+    if w.min() <= 1e-12 * max(w.max(), 1e-300):
+        return None, None, V[:, 0].tolist(), J
+    cov = np.linalg.inv(JTJ)
+    se = np.sqrt(np.diag(cov))
+    return se, cov / np.outer(se, se), None, J
+
+
+def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_every=1):
+    """Fit ``campaign``; returns the JSON-ready record (and writes it to ``json_path``)."""
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    start = time.perf_counter()
+    misfit = Misfit(campaign)
+    names = misfit.names
+    p0 = misfit.initial()
+    x0 = misfit.to_unconstrained(p0)
+
+    value_and_grad = jax.jit(jax.value_and_grad(misfit.value))
+    grad_physical = jax.jit(jax.grad(misfit.value_physical))
+    opt = optax.lbfgs()
+
+    @jax.jit
+    def step(x, state):
+        value, grad = optax.value_and_grad_from_state(misfit.value)(x, state=state)
+        updates, state = opt.update(grad, state, x, value=value, grad=grad,
+                                    value_fn=misfit.value)
+        return optax.apply_updates(x, updates), state, value, grad
+
+    log(f"jaxflow calibrate: {campaign.path}: {len(campaign.dataset.slopes)} slopes, "
+        f"{campaign.dataset.n_observations} observations, free {', '.join(names)}; compiling ...")
+    f0, _ = value_and_grad(x0)
+    g0 = np.asarray(grad_physical(jnp.asarray(p0)))
+    initial = {"parameters": dict(zip(names, p0.tolist(), strict=True)), "misfit": float(f0),
+               "gradient": dict(zip(names, g0.tolist(), strict=True))}
+    log(f"jaxflow calibrate: initial misfit {float(f0):.6g}; compiled in "
+        f"{time.perf_counter() - start:.1f} s")
+
+    checkpoint = pathlib.Path(str(json_path) + ".checkpoint.npz") if json_path else None
+    x, state, done, history = x0, opt.init(x0), 0, []
+    if resume:
+        if checkpoint is None or not checkpoint.exists():
+            raise ValueError(f"--resume: no checkpoint {checkpoint} to resume from")
+        x, state, done, history = _load_checkpoint(checkpoint, state, names)
+        log(f"jaxflow calibrate: resumed at step {done}, misfit {history[-1]['misfit']:.6g}")
+
+    converged = False
+    previous = history[-1]["misfit"] if history else float(f0)
+    for k in range(done, campaign.steps):
+        x, state, value, grad = step(x, state)
+        value = float(misfit.value(x))
+        p = np.asarray(misfit.to_physical(x))
+        gnorm = float(jnp.linalg.norm(grad))
+        history.append({"step": k + 1, "misfit": value,
+                        "parameters": dict(zip(names, p.tolist(), strict=True))})
+        shown = ", ".join(f"{n} = {v:.6g}" for n, v in zip(names, p, strict=True))
+        log(f"step {k + 1:4d}/{campaign.steps}  misfit {value:.6g}  {shown}  |grad| {gnorm:.2e}")
+        if checkpoint and (k + 1) % checkpoint_every == 0:
+            _save_checkpoint(checkpoint, x, state, k + 1, history)
+        change = abs(previous - value) / max(abs(previous), 1e-300)
+        if (change < campaign.tolerance and k > 0) or gnorm < GRADIENT_TOLERANCE:
+            converged = True
+            break
+        previous = value
+
+    p = np.asarray(misfit.to_physical(x)) if history else p0
+    final = float(misfit.value_physical(jnp.asarray(p)))
+    se, corr, null, J = uncertainty(misfit, p)
+    n_obs = int(J.shape[0])
+    dof = max(n_obs - len(names), 1)
+    record = {
+        "campaign": str(campaign.path), "dataset": campaign.dataset.name,
+        "synthetic_data": campaign.dataset.synthetic, "rheology": campaign.rheology,
+        "scheme": campaign.scheme, "nz": campaign.nz,
+        "parameters": dict(zip(names, p.tolist(), strict=True)),
+        "units": {n: {"nu": "m^2/s", "delta_deg": "deg", "mu2_deg": "deg"}[n] for n in names},
+        "initial": initial, "misfit": final, "steps": len(history), "converged": converged,
+        "uncertainty": (dict(zip(names, se.tolist(), strict=True)) if se is not None
+                        else {n: None for n in names}),
+        "correlation": corr.tolist() if corr is not None else None,
+        "unconstrained_direction": null,
+        "n_observations": n_obs, "reduced_chi2": final / dof,
+        "history": history, "wall_time_s": time.perf_counter() - start,
+        "misfit_definition": "sum over observations of ((model - data) / sigma)^2",
+        "optimizer": "optax.lbfgs (zoom line search), bounds by sigmoid (log-sigmoid for nu)",
+    }
+    if json_path:
+        write_json(json_path, record)
+        if checkpoint and checkpoint.exists():
+            checkpoint.unlink()
+    return record
+
+
+def _save_checkpoint(path, x, state, step, history):
+    leaves = jax.tree_util.tree_leaves(state)
+    arrays = {f"leaf{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)}
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, x=np.asarray(x), step=step, history=json.dumps(history), **arrays)
+    _atomic_write_bytes(path, write)
+
+
+def _load_checkpoint(path, template, names):
+    with np.load(path) as data:
+        leaves, treedef = jax.tree_util.tree_flatten(template)
+        stored = [data[f"leaf{i}"] for i in range(len(leaves))]
+        state = jax.tree_util.tree_unflatten(
+            treedef, [jnp.asarray(s, dtype=leaf.dtype) for s, leaf in zip(stored, leaves,
+                                                                           strict=True)])
+        history = json.loads(str(data["history"]))
+        if history and list(history[-1]["parameters"]) != list(names):
+            raise ValueError(f"--resume: {path} belongs to a campaign with parameters "
+                             f"{list(history[-1]['parameters'])}, not {list(names)}")
+        return jnp.asarray(data["x"]), state, int(data["step"]), history
+
+
+def finite_or_none(x):
+    return x if x is not None and math.isfinite(x) else None

@@ -1,0 +1,141 @@
+"""The differentiable misfit of a campaign.
+
+misfit = sum over every observation of ((model - data) / sigma)^2, a chi-square: b(t) samples,
+U(Z) samples and stopping times, all slopes together. Free parameters are optimised in an
+unconstrained variable x mapped into their bounds: p = low + (high - low) sigmoid(x), in log space
+for nu. Each slope has its own static plan (a static argument of the jitted solver), built once
+per campaign at the corner of the parameter box that needs the smallest time step and the longest
+run (nu and mu2 at their upper bounds, delta at its lower bound), so that the CFL condition holds
+everywhere in the box. A slope is simulated only as far as its last observation, or until the
+layer has stopped when a stopping time is observed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxflow as jf
+from jaxflow.observables import threshold_height
+from jaxflow.timegrid import MAX_TIME
+
+DEFAULTS = {"h": 0.02, "b0": 0.005, "initial_profile": "linear", "alpha1": 70.0, "alpha2": 0.1,
+            "beta": 130.0, "alpha3": 545.0, "g": 9.81, "delta_deg": 26.0, "nu": 5e-5,
+            "mu2_deg": 28.0, "I0": 0.279, "d": 7e-4, "phi": 0.62}
+
+
+class Misfit:
+    """Residuals and misfit of a :class:`~jaxflow.calibrate.campaign.Campaign`."""
+
+    def __init__(self, campaign):
+        self.campaign = campaign
+        self.names = campaign.names
+        self.inputs = {**DEFAULTS, **campaign.dataset.scene, **campaign.fixed}
+        self.low = np.array([p.low for p in campaign.free])
+        self.high = np.array([p.high for p in campaign.free])
+        self.log = np.array([p.log_scale for p in campaign.free])
+        self.groups = [self._group(theta) for theta in campaign.dataset.slopes]
+
+    # -- parameters ---------------------------------------------------------------------------
+    def to_physical(self, x):
+        s = jax.nn.sigmoid(x)
+        lo = jnp.where(self.log, jnp.log(self.low), self.low)
+        hi = jnp.where(self.log, jnp.log(self.high), self.high)
+        y = lo + (hi - lo) * s
+        return jnp.where(self.log, jnp.exp(y), y)
+
+    def to_unconstrained(self, p):
+        p = np.asarray(p, dtype=float)
+        lo = np.where(self.log, np.log(self.low), self.low)
+        hi = np.where(self.log, np.log(self.high), self.high)
+        y = np.where(self.log, np.log(p), p)
+        s = (y - lo) / (hi - lo)
+        return jnp.asarray(np.log(s / (1.0 - s)))
+
+    def initial(self):
+        return np.array([p.initial for p in self.campaign.free])
+
+    def scene(self, theta_deg, values):
+        """The Scene at one slope for free-parameter values (physical units, ordered by names)."""
+        v = dict(self.inputs)
+        v.update({name: values[i] for i, name in enumerate(self.names)})
+        profile = {"linear": lambda: jf.LinearProfile(v["alpha1"]),
+                   "exponential": lambda: jf.ExponentialProfile(v["alpha2"], v["beta"]),
+                   "bagnold": lambda: jf.BagnoldProfile(v["alpha3"])}[v["initial_profile"]]()
+        if self.campaign.rheology == "constant":
+            rheology = jf.ConstantViscosity(v["nu"])
+        else:
+            rheology = jf.MuI(mu2=jnp.tan(jnp.deg2rad(v["mu2_deg"])), I0=v["I0"], d=v["d"],
+                              phi=v["phi"])
+        return jf.Scene(theta=math.radians(theta_deg), delta=jnp.deg2rad(v["delta_deg"]),
+                        h=v["h"], b0=v["b0"], profile=profile, rheology=rheology, g=v["g"])
+
+    # -- observations -------------------------------------------------------------------------
+    def _group(self, theta):
+        d, c = self.campaign.dataset, self.campaign
+        interface = [o for o in d.interface if o.theta_deg == theta]
+        velocity = [o for o in d.velocity if o.theta_deg == theta]
+        stops = [o for o in d.stopping_time if o.theta_deg == theta]
+        snap_times = sorted({o.time for o in velocity}
+                            | {float(t) for o in interface if o.threshold for t in o.t})
+        last = max([0.0, *snap_times, *(float(o.t[-1]) for o in interface)])
+        worst = np.array([p.low if p.name == "delta_deg" else p.high for p in c.free])
+        planning = self.scene(theta, worst)
+        if stops:
+            bound = float(jf.analytic.stopping_time(planning))
+            t_end = max(1.01 * bound, last) if math.isfinite(bound) else MAX_TIME
+        else:
+            t_end = last if last > 0.0 else None
+        plan = jf.plan(planning, nz=c.nz, t_end=t_end, snapshots=tuple(snap_times),
+                       courant=c.courant)
+        index = {t: k for k, t in enumerate(snap_times)}
+        return {"theta": theta, "plan": plan, "interface": interface, "velocity": velocity,
+                "stops": stops, "snap_index": index}
+
+    # -- the model ------------------------------------------------------------------------------
+    def _residuals_of_group(self, g, values):
+        sol = jf.simulate(self.scene(g["theta"], values), plan=g["plan"])
+        h = sol.Z[-1] + 0.5 * (sol.Z[1] - sol.Z[0])
+        out = []
+        for o in g["interface"]:
+            if o.threshold:
+                model = jnp.stack([threshold_height(sol.U[g["snap_index"][float(t)]], h,
+                                                    o.threshold) for t in o.t])
+            else:
+                model = jnp.interp(jnp.asarray(o.t), sol.t, sol.b)
+            out.append((model - o.b) / o.sigma)
+        for o in g["velocity"]:
+            U = sol.U[g["snap_index"][o.time]]
+            Zn = jnp.concatenate([jnp.zeros(1), sol.Z, jnp.reshape(h, (1,))])
+            Un = jnp.concatenate([jnp.zeros(1), U, U[-1:]])
+            out.append((jnp.interp(jnp.asarray(o.Z), Zn, Un) - o.U) / o.sigma)
+        for o in g["stops"]:
+            out.append(jnp.reshape((sol.t_stop - o.value) / o.sigma, (1,)))
+        return out
+
+    def residuals_physical(self, values):
+        """Weighted residuals (model - data)/sigma for parameter values in physical units."""
+        parts = []
+        for g in self.groups:
+            parts.extend(self._residuals_of_group(g, values))
+        return jnp.concatenate(parts)
+
+    def residuals(self, x):
+        return self.residuals_physical(self.to_physical(x))
+
+    def value(self, x):
+        """The misfit (chi-square) at unconstrained parameters x."""
+        r = self.residuals(x)
+        return jnp.sum(r * r)
+
+    def value_physical(self, values):
+        r = self.residuals_physical(values)
+        return jnp.sum(r * r)
+
+    def simulate(self, theta, values, snapshots=None):
+        """A forward run at one slope for plotting (its own plan, to the layer's stop)."""
+        scene = self.scene(theta, [float(v) for v in values])
+        return jf.simulate(scene, nz=self.campaign.nz, snapshots=snapshots)

@@ -1,0 +1,45 @@
+"""The jitted projection scheme against a plain NumPy loop of eqs. (29), (30) and the ghosts.
+
+An independent, obviously-correct implementation: any slip in the scan (an off-by-one in time, a
+ghost value, the snapshot bookkeeping, the stop location) shows up as a difference far above the
+round-off of a few hundred steps (~1e-15 m/s).
+"""
+
+import numpy as np
+import pytest
+
+import jaxflow as jf
+
+
+def numpy_projection(U0, h, nu, S, dt, n_steps):
+    nz = U0.size
+    dz = h / nz
+    U = U0.copy()
+    history = [U.copy()]
+    t_stop = np.inf
+    for n in range(n_steps):
+        ghost = np.concatenate([[-U[0]], U, [U[-1]]])  # U_0 = -U_1, U_{nz+1} = U_nz
+        half = U + dt * (nu * (ghost[2:] - 2 * U + ghost[:-2]) / dz**2 - S)
+        if np.isinf(t_stop) and U.max() > 0 and half.max() <= 0:
+            t_stop = n * dt + dt * U.max() / (U.max() - half.max())
+        U = np.maximum(half, 0.0)
+        history.append(U.copy())
+    return np.array(history), t_stop
+
+
+@pytest.mark.parametrize("theta", [19.0, 24.0])
+def test_projection_matches_a_numpy_loop(theta):
+    scene = jf.Scene.from_degrees(theta, 26.0, rheology=jf.ConstantViscosity(1e-4))
+    base = jf.plan(scene, nz=16)
+    steps = (0, 7, 8, base.n_steps // 3, base.n_steps - 1, base.n_steps)
+    times = tuple(k * base.dt for k in steps) + ((7.25) * base.dt,)
+    plan = jf.plan(scene, nz=16, snapshots=times)
+    assert plan.n_steps == base.n_steps and plan.dt == base.dt
+    sol = jf.simulate(scene, plan=plan)
+    U0 = np.asarray(scene.initial_velocity(sol.Z))
+    history, t_stop = numpy_projection(U0, 0.02, 1e-4, float(scene.source_term), plan.dt,
+                                       plan.n_steps)
+    expected = np.array([history[k] for k in steps] + [0.75 * history[7] + 0.25 * history[8]])
+    np.testing.assert_allclose(np.asarray(sol.U), expected, rtol=1e-12, atol=1e-14)
+    assert np.isfinite(t_stop)
+    assert float(sol.t_stop) == pytest.approx(t_stop, rel=1e-12)
