@@ -78,6 +78,14 @@ def build_parser():
     s.add_argument("--json", metavar="PATH", help="write the results as JSON")
     s.add_argument("--plot", metavar="PATH", help="write b(t) and U(Z) as a PNG")
     s.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    c = sub.add_parser("calibrate", help="fit nu, delta or mu2 to a data set (a campaign TOML)")
+    c.add_argument("campaign", help="campaign file, see calibration/README.md")
+    c.add_argument("--json", metavar="PATH",
+                   help="result record (default: results/<campaign name>.json)")
+    c.add_argument("--plot", metavar="PATH", help="model against data (default: next to --json)")
+    c.add_argument("--resume", action="store_true",
+                   help="continue a killed run from its last saved step")
+    c.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     f = sub.add_parser("figures", help="recompute the paper's Figures 5, 10-16 and Table 1")
     f.add_argument("--out", default="figures", help="output folder (figures)")
     f.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -176,6 +184,30 @@ def run_simulate(args, log):
     return 0
 
 
+def run_calibrate(args, log):
+    from jaxflow.calibrate import Misfit, calibrate, load_campaign
+    from jaxflow.calibrate.report import plot_fit
+
+    campaign = load_campaign(args.campaign)
+    stem = os.path.splitext(os.path.basename(args.campaign))[0]
+    json_path = args.json or os.path.join("results", f"{stem}.json")
+    plot_path = args.plot or os.path.splitext(json_path)[0] + ".png"
+    for path in (json_path, plot_path):
+        if os.path.isdir(path):
+            raise ValueError(f"output path {path!r} is a folder")
+    record = calibrate(campaign, json_path=json_path, resume=args.resume, log=log)
+    tmp = _atomic_write(plot_path, lambda tmp: plot_fit(Misfit(campaign), record, tmp))
+    os.replace(tmp, plot_path)
+    shown = ", ".join(
+        f"{n} = {v:.6g}" + (f" ± {record['uncertainty'][n]:.2g}"
+                            if record["uncertainty"][n] is not None else " (unconstrained)")
+        for n, v in record["parameters"].items())
+    log(f"jaxflow calibrate: {shown}; misfit {record['misfit']:.6g} "
+        f"(reduced chi2 {record['reduced_chi2']:.3g}), {record['steps']} steps, "
+        f"converged: {record['converged']}; wrote {json_path} and {plot_path}")
+    return 0
+
+
 def run_figures(args, log):
     from jaxflow.figures import make_all
 
@@ -209,6 +241,8 @@ def main(argv=None):
     try:
         if args.command == "figures":
             return run_figures(args, log)
+        if args.command == "calibrate":
+            return run_calibrate(args, log)
         return run_simulate(args, log)
     except ValueError as err:
         print(f"jaxflow {args.command}: error: {err}", file=sys.stderr)

@@ -20,11 +20,12 @@ Ends, documented behaviour:
 
 * the stop: as b -> h the CFL step (25) shrinks with the remaining thickness h - b, so b would
   approach h geometrically, in ever smaller steps. Once h - b is below one cell of the full layer,
-  h / nY, the run is finished at the current interface speed: t_stop = t^n + (h - b^n)/b'^n, an
-  error of the order of one cell, like the scheme itself. It also ends when even b^{n+1} = h
-  leaves U_1 < 0 (the rest of the layer comes to rest within the step): t_stop is then t^n plus
-  the time for the largest velocity to reach 0 at the rate S (the maximum-principle bound of
-  :mod:`jaxflow.timegrid`), at most one step.
+  h / nY, the run is finished at the current interface speed: t_stop = t^n + min((h - b^n)/b'^n,
+  dt^n), an error of the order of one cell, like the scheme itself (a layer that starts thinner
+  than a cell, with no interface speed yet, takes the maximum-principle time max U / S). It also
+  ends when even b^{n+1} = h leaves U_1 < 0 (the rest of the layer comes to rest within the step):
+  t_stop is then t^n plus the time for the largest velocity to reach 0 at the rate S (the
+  maximum-principle bound of :mod:`jaxflow.timegrid`), at most one step.
 * the bed: if the root falls below 0 the interface is set on the bed, b = 0 (Figure 10c). There
   only the no-slip condition (24a) is kept, and (24b) is dropped, until a solve with b fixed at 0
   gives U_1 < 0 again, when the interface lifts off.
@@ -106,7 +107,7 @@ def _run(scene, plan):
         stopping = thin | at_rest
         t_rest = t + jnp.minimum(dt, jnp.max(U) / S)
         rising = bdot_prev > 0.0
-        t_thin = jnp.where(rising, t + L / jnp.where(rising, bdot_prev, 1.0),
+        t_thin = jnp.where(rising, t + jnp.minimum(L / jnp.where(rising, bdot_prev, 1.0), dt),
                            t + jnp.max(U) / S)  # no interface speed yet: the top decelerates at S
         t_rest = jnp.where(thin, t_thin, t_rest)
         t_new = t + dt

@@ -1,0 +1,51 @@
+"""Plots of a fitted campaign: model against data, one row per slope."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def plot_fit(misfit, record, path):
+    """b(t) and U(Z): data with one-sigma bars, the fitted model and the initial guess."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = misfit.names
+    fitted = [record["parameters"][n] for n in names]
+    start = [record["initial"]["parameters"][n] for n in names]
+    slopes = misfit.campaign.dataset.slopes
+    fig, axes = plt.subplots(len(slopes), 2, figsize=(10, 3.2 * len(slopes)), squeeze=False,
+                             constrained_layout=True)
+    label = "synthetic data" if misfit.campaign.dataset.synthetic else "data"
+    for row, g in zip(axes, misfit.groups, strict=True):
+        theta = g["theta"]
+        times = tuple(sorted({o.time for o in g["velocity"]}))
+        sols = [misfit.simulate(theta, v, snapshots=times or None) for v in (fitted, start)]
+        ax_b, ax_u = row
+        for sol, style, what in ((sols[0], "-", "fitted"), (sols[1], ":", "initial")):
+            ax_b.plot(sol.t, sol.b, style, color="C0" if what == "fitted" else "0.5",
+                      label=f"model, {what}")
+        for o in g["interface"]:
+            ax_b.errorbar(o.t, o.b, yerr=o.sigma, fmt="o", ms=3, color="k", label=label)
+        for o in g["stops"]:
+            ax_b.errorbar([o.value], [float(sols[0].Z[-1])], xerr=o.sigma, fmt="*", ms=10,
+                          color="C3", label=f"{label}: t_stop")
+        ax_b.set(xlabel="t [s]", ylabel="b [m]", title=f"θ = {theta:g}°")
+        ax_b.legend(fontsize=7)
+        if g["velocity"]:
+            for k, o in enumerate(g["velocity"]):
+                i = times.index(o.time)
+                ax_u.errorbar(o.U, o.Z, xerr=o.sigma, fmt="o", ms=3, color=f"C{k + 1}",
+                              label=f"{label}, t = {o.time:g} s")
+                ax_u.plot(np.asarray(sols[0].U[i]), sols[0].Z, "-", color=f"C{k + 1}")
+            ax_u.set(xlabel="U [m/s]", ylabel="Z [m]", title=f"θ = {theta:g}°: U(Z), model —")
+            ax_u.legend(fontsize=7)
+        else:
+            ax_u.axis("off")
+    shown = ", ".join(f"{n} = {v:.4g}" for n, v in zip(names, fitted, strict=True))
+    fig.suptitle(f"{misfit.campaign.dataset.name}: {shown}; misfit {record['misfit']:.4g}",
+                 fontsize=10)
+    fig.savefig(path, dpi=100, format="png")
+    plt.close(fig)

@@ -1,0 +1,224 @@
+"""Calibration: data and campaign contracts, misfit gradients, fitting, resume."""
+
+import json
+import pathlib
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import fitted_order
+
+from jaxflow.calibrate import Misfit, calibrate, load_campaign, load_dataset
+from jaxflow.cli import main
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SYNTH = ROOT / "data" / "synthetic"
+
+
+def write_set(folder, manifest, files):
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "manifest.toml").write_text(manifest)
+    for name, text in files.items():
+        (folder / name).write_text(text)
+    return folder
+
+
+GOOD = """[dataset]
+name = "t"
+source = "test"
+synthetic = true
+[scene]
+h = 0.02
+[[interface]]
+theta_deg = 22.0
+file = "b.csv"
+sigma = 1e-4
+"""
+
+
+@pytest.mark.parametrize("csv, fragment", [
+    ("t,b\n0.1,0.004\n0.2,0.005\n", None),
+    ("# exported\nt, b\n0.1,0.004\n", None),
+    ("0.1,0.004\n0.2,0.005\n", "b.csv:1: header must be 't,b'"),
+    ("t,b\n0.2,0.004\n0.1,0.005\n", "b.csv:3: t = 0.1 does not increase"),
+    ("t,b\n0.1,nan\n", "b.csv:2: b = nan is not finite"),
+    ("t,b\n0.1,4.0\n", "b.csv:2: b = 4 is outside [0, 0.02] (check the units"),
+    ("t,b\n0.1\n", "b.csv:2: expected 2 values, found 1"),
+    ("t,b\n", "b.csv: no data rows"),
+])
+def test_interface_csv_validation(tmp_path, csv, fragment):
+    folder = write_set(tmp_path / "set", GOOD, {"b.csv": csv})
+    if fragment is None:
+        assert load_dataset(folder).n_observations >= 1
+    else:
+        with pytest.raises(ValueError) as info:
+            load_dataset(folder)
+        assert fragment in str(info.value)
+
+
+@pytest.mark.parametrize("edit, fragment", [
+    (("sigma = 1e-4", "sigma = 1e-4\nsigmma = 2"), "manifest.toml:11: unknown key 'sigmma' in "
+                                                   "[[interface]]; did you mean 'sigma'?"),
+    (('file = "b.csv"', 'file = "missing.csv"'), "missing.csv: file not found"),
+    (("synthetic = true", ""), "needs 'synthetic = true' or 'synthetic = false'"),
+    (("h = 0.02", "h = -1"), "manifest.toml:6: h = -1 in [scene] is out of range"),
+    (("theta_deg = 22.0", "theta_deg = 95.0"), "theta_deg = 95 in [[interface]] is out of range"),
+])
+def test_manifest_validation(tmp_path, edit, fragment):
+    folder = write_set(tmp_path / "set", GOOD.replace(*edit), {"b.csv": "t,b\n0.1,0.004\n"})
+    with pytest.raises(ValueError) as info:
+        load_dataset(folder)
+    assert fragment in str(info.value)
+
+
+CAMPAIGN = """[campaign]
+dataset = "{dataset}"
+rheology = "constant"
+nz = 20
+[parameters]
+nu = {{ initial = 3e-5, bounds = [1e-5, 1e-4] }}
+delta_deg = {{ initial = 26.5, bounds = [25.5, 28.0] }}
+[optimizer]
+steps = 4
+"""
+
+
+def campaign_file(tmp_path, text=CAMPAIGN, dataset=SYNTH / "constant_nu"):
+    path = tmp_path / "c.toml"
+    path.write_text(text.format(dataset=dataset))
+    return path
+
+
+@pytest.mark.parametrize("edit, fragment", [
+    (("nz = 20", "nz = 20\n[fixed]\nnu = 1e-5"), "nu is both free ([parameters]) and fixed"),
+    (("initial = 3e-5", "initial = 3e-4"), "nu: initial = 0.0003 m^2/s is not strictly inside"),
+    (("[25.5, 28.0]", "[23.0, 28.0]"), "lower bound 23 deg is at or below the data set's "
+                                       "steepest slope 24 deg"),
+    (('rheology = "constant"', 'rheology = "constant"\nschem = "projection"'),
+     "unknown key 'schem' in [campaign]; did you mean 'scheme'?"),
+    (('rheology = "constant"', 'rheology = "constant"\nscheme = "moving-interface"'),
+     "only the projection scheme gives"),
+    (('delta_deg = {{', 'mu2_deg = {{'), "unknown key 'mu2_deg' in [parameters] (rheology "
+                                         "constant)"),
+])
+def test_campaign_validation(tmp_path, edit, fragment):
+    path = campaign_file(tmp_path, CAMPAIGN.replace(*edit))
+    with pytest.raises(ValueError) as info:
+        load_campaign(path)
+    assert fragment in str(info.value) and str(path) in str(info.value)
+
+
+def test_campaign_errors_exit_2_with_one_line(tmp_path, capsys):
+    path = campaign_file(tmp_path, CAMPAIGN.replace("initial = 3e-5", "initial = 3e-4"))
+    try:
+        code = main(["calibrate", str(path), "--json", str(tmp_path / "r.json")])
+    except SystemExit as exit_:
+        code = exit_.code
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not strictly inside" in err[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.toml"]
+
+
+# ---- gradients of the misfit ------------------------------------------------------------------
+
+@pytest.fixture(scope="module", params=["constant", "mu-i"])
+def misfit(request, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp(request.param)
+    if request.param == "constant":
+        text, dataset = CAMPAIGN, SYNTH / "constant_nu"
+    else:
+        text = (CAMPAIGN.replace('"constant"', '"mu-i"')
+                .replace("nu = {{ initial = 3e-5, bounds = [1e-5, 1e-4] }}",
+                         "mu2_deg = {{ initial = 28.5, bounds = [28.1, 31.0] }}")
+                .replace("[25.5, 28.0]", "[25.5, 28.0]"))
+        dataset = SYNTH / "mu_i"
+    m = Misfit(load_campaign(campaign_file(tmp, text, dataset)))
+    return m, jnp.asarray(m.initial()), jax.jit(m.value_physical)
+
+
+def test_misfit_gradient_matches_central_differences(misfit):
+    # Physical units (m^2/s, deg); relative step 1e-6: inside one smooth piece of the discrete
+    # map (its kinks are ~1e-4 apart in relative parameter), truncation ~1e-12, round-off of a
+    # misfit of 1e5 summed over ~200 residuals ~1e-9 relative; rtol 1e-4.
+    m, p0, f = misfit
+    g = np.asarray(jax.grad(m.value_physical)(p0))
+    for i in range(len(p0)):
+        e = 1e-6 * abs(float(p0[i]))
+        fd = (float(f(p0.at[i].add(e))) - float(f(p0.at[i].add(-e)))) / (2 * e)
+        assert g[i] == pytest.approx(fd, rel=1e-4)
+
+
+def test_forward_and_reverse_mode_agree(misfit):
+    m, p0, _ = misfit
+    rev = np.asarray(jax.grad(m.value_physical)(p0))
+    J = np.asarray(jax.jacfwd(m.residuals_physical)(p0))
+    r = np.asarray(m.residuals_physical(p0))
+    np.testing.assert_allclose(2.0 * J.T @ r, rev, rtol=1e-9)
+
+
+def test_taylor_remainder_falls_like_h_squared(misfit, record_property):
+    # f(p + h v) - f(p) - h g.v = O(h^2) for a differentiable f: the fitted order of the
+    # remainder over h = 1e-2 ... 1e-4 (relative) must be 2 within 0.25 (kinks of the discrete
+    # map enter only at smaller h). A wrong gradient gives order 1.
+    m, p0, f = misfit
+    v = p0 * jnp.asarray([1.0, -0.7][: len(p0)])
+    g = jax.grad(m.value_physical)(p0)
+    f0 = float(f(p0))
+    hs = np.array([1e-2, 3e-3, 1e-3, 3e-4, 1e-4])
+    rem = [abs(float(f(p0 + h * v)) - f0 - h * float(g @ v)) for h in hs]
+    order = -fitted_order(hs, rem)
+    record_property("taylor_order", order)
+    assert abs(order - 2.0) <= 0.25
+
+
+# ---- fitting and resuming --------------------------------------------------------------------
+
+def test_fit_lowers_the_misfit_and_reports_everything(tmp_path):
+    out = tmp_path / "fit.json"
+    record = calibrate(load_campaign(campaign_file(tmp_path)), json_path=out, log=lambda m: None)
+    on_disk = json.loads(out.read_text())
+    assert on_disk["parameters"] == record["parameters"]
+    for key in ("parameters", "initial", "misfit", "steps", "converged", "uncertainty",
+                "correlation"):
+        assert key in record
+    assert set(record["initial"]) == {"parameters", "misfit", "gradient"}
+    assert record["misfit"] < 0.5 * record["initial"]["misfit"]
+    assert all(v > 0 for v in record["uncertainty"].values())
+    assert np.allclose(np.diag(record["correlation"]), 1.0)
+    assert not list(tmp_path.glob("*.checkpoint.npz"))
+
+
+class Killed(Exception):
+    pass
+
+
+def test_resume_continues_a_killed_run_exactly(tmp_path):
+    campaign = load_campaign(campaign_file(tmp_path))
+    whole = calibrate(campaign, json_path=tmp_path / "whole.json", log=lambda m: None)
+
+    def kill_after_two(message):
+        if message.startswith("step    2/"):
+            raise Killed
+
+    with pytest.raises(Killed):
+        calibrate(campaign, json_path=tmp_path / "part.json", log=kill_after_two)
+    assert not (tmp_path / "part.json").exists()
+    assert (tmp_path / "part.json.checkpoint.npz").exists()
+    resumed = calibrate(campaign, json_path=tmp_path / "part.json", resume=True,
+                        log=lambda m: None)
+    assert [h["step"] for h in resumed["history"]] == [h["step"] for h in whole["history"]]
+    for name, value in whole["parameters"].items():
+        assert resumed["parameters"][name] == pytest.approx(value, rel=1e-12)
+
+
+def test_the_shipped_data_sets_load():
+    for name in ("constant_nu", "mu_i"):
+        d = load_dataset(SYNTH / name)
+        assert d.synthetic and "SYNTHETIC" in d.source and d.n_observations == 198
+    real = load_dataset(ROOT / "data" / "lusso2017")
+    assert not real.synthetic
+    assert [o.value for o in real.stopping_time] == [0.94, 1.3, 3.3]  # Table 1, experiments
+    shutil.rmtree(ROOT / "data" / "lusso2017" / "__pycache__", ignore_errors=True)
