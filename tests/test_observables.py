@@ -86,3 +86,15 @@ def test_lowest_interface_at_the_start_is_the_first_sample():
 
 def test_locate_crossing_is_linear_interpolation():
     assert float(observables.locate_crossing(1.0, 0.5, 3.0, -1.0)) == pytest.approx(1.375)
+
+
+def test_threshold_height_is_where_the_profile_reaches_the_threshold():
+    # Section 3.3: the experiments put b where U reaches 1 cm/s. On a linear profile
+    # U = 70 (Z - 0.005) the crossing of 0.01 m/s is at Z = 0.005 + 0.01/70 exactly (linear
+    # interpolation between cell centres is exact for a linear profile).
+    U = jnp.asarray(70.0 * np.maximum(Z - 0.005, 0.0))
+    z = float(observables.threshold_height(U, H, 0.01))
+    assert z == pytest.approx(0.005 + 0.01 / 70.0, abs=1e-15)
+    assert float(observables.threshold_height(jnp.zeros(NZ), H, 0.01)) == H
+    g = jax.grad(lambda a: observables.threshold_height(a * U, H, 0.01))(1.0)
+    assert float(g) == pytest.approx(-0.01 / 70.0, rel=1e-9)  # d/da of 0.005 + 0.01/(70 a)
