@@ -96,13 +96,8 @@ def scene_from_args(args):
     import jaxflow as jf
     from jaxflow import validation
 
-    validation.check_range("theta", args.theta, 0.0, 90.0, low_open=True, high_open=True,
-                           unit="deg")
-    validation.check_range("delta", args.delta, 0.0, 90.0, low_open=True, high_open=True,
-                           unit="deg")
-    validation.check_range("mu2-deg", args.mu2_deg, 0.0, 90.0, low_open=True, high_open=True,
-                           unit="deg")
-    validation.check_range("nu", args.nu, 0.0, unit="m^2/s")
+    # theta, delta, h, b0 and nu are checked by jaxflow.plan (scene.validate); mu2 is checked here
+    # in the degrees the user typed.
     if args.rheology == "mu-i":
         validation.check_range("mu2-deg", args.mu2_deg, args.delta, 90.0, low_open=True,
                                high_open=True, unit="deg (mu2 must exceed mu_s = tan delta)")

@@ -63,41 +63,37 @@ def _save(fig, out, name):
     return str(path)
 
 
-def figure_5(out, nz=200):
-    """Inviscid b(t) (eq. 16) for the three initial profiles and three slopes."""
+def _b_panels(out, name, panels, nz):
+    """One b(t) panel per (title, scene_of_theta, key), each with the three slopes."""
     plt = _plt()
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharey=True, constrained_layout=True)
+    fig, axes = plt.subplots(1, len(panels), figsize=(13, 3.8), sharey=True,
+                             constrained_layout=True)
     data = {}
-    for ax, name in zip(axes, PROFILES, strict=True):
+    for ax, (title, scene_of, key) in zip(axes, panels, strict=True):
         for k, theta in enumerate(SLOPES):
-            sol = jf.simulate(_scene(theta, name), nz=nz)
-            data[f"{name}/{theta:g}"] = _curve(sol)
+            sol = jf.simulate(scene_of(theta), nz=nz)
+            data[f"{key}/{theta:g}"] = _curve(sol)
             ax.plot(sol.t, sol.b, color=f"C{k}", label=f"θ = {theta:g}°")
         _experimental_stops(ax)
-        ax.set_title(f"Fig. 5: inviscid, {name} profile", fontsize=10)
+        ax.set_title(title, fontsize=10)
         ax.set_xlabel("t [s]")
     axes[0].set_ylabel("b [m]")
     axes[0].legend(fontsize=8, title=NO_CURVES, title_fontsize=7)
-    return {"png": _save(fig, out, "figure05"), "curves": data}
+    return {"png": _save(fig, out, name), "curves": data}
+
+
+def figure_5(out, nz=200):
+    """Inviscid b(t) (eq. 16) for the three initial profiles and three slopes."""
+    return _b_panels(out, "figure05", [
+        (f"Fig. 5: inviscid, {p} profile", lambda theta, p=p: _scene(theta, p), p)
+        for p in PROFILES], nz)
 
 
 def figure_10(out, nz=200):
     """b(t) with constant viscosity, linear profile: nu = 1e-5, 5e-5, 1e-4 m^2/s."""
-    plt = _plt()
-    nus = (1e-5, 5e-5, 1e-4)
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharey=True, constrained_layout=True)
-    data = {}
-    for ax, nu in zip(axes, nus, strict=True):
-        for k, theta in enumerate(SLOPES):
-            sol = jf.simulate(_scene(theta, nu=nu), nz=nz)
-            data[f"{nu:g}/{theta:g}"] = _curve(sol)
-            ax.plot(sol.t, sol.b, color=f"C{k}", label=f"θ = {theta:g}°")
-        _experimental_stops(ax)
-        ax.set_title(f"Fig. 10: ν = {nu:g} m²/s", fontsize=10)
-        ax.set_xlabel("t [s]")
-    axes[0].set_ylabel("b [m]")
-    axes[0].legend(fontsize=8, title=NO_CURVES, title_fontsize=7)
-    return {"png": _save(fig, out, "figure10"), "curves": data}
+    return _b_panels(out, "figure10", [
+        (f"Fig. 10: ν = {nu:g} m²/s", lambda theta, nu=nu: _scene(theta, nu=nu), f"{nu:g}")
+        for nu in (1e-5, 5e-5, 1e-4)], nz)
 
 
 SNAPSHOTS = {19.0: (0.0, 0.1, 0.2, 0.3, 0.4), 24.0: (0.0, 0.25, 0.5, 0.75, 1.0)}

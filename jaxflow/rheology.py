@@ -103,5 +103,3 @@ class MuI:
         depth = jnp.maximum(depth, scene.h / 1000.0)
         return scene.source_term / self.zero_shear_viscosity(depth, scene)
 
-
-RHEOLOGIES = {r.name: r for r in (Inviscid, ConstantViscosity, MuI)}

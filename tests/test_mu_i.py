@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import central_difference, fitted_order, rms_on
+from helpers import assert_matches_central_differences, fitted_order, rms_on
 
 import jaxflow as jf
 
@@ -129,14 +129,7 @@ def test_gradients_match_central_differences_and_modes_agree(mu_i_observables):
         r, f = np.asarray(rev[i]), np.asarray(fwd[i])
         assert np.all(np.isfinite(r))
         np.testing.assert_allclose(f, r, rtol=1e-10, atol=1e-14 * np.abs(r).max())
-
-        def along(x, i=i):
-            args = list(x0)
-            args[i] = x
-            return scalars(*args)
-
-        fd = central_difference(along, x0[i], 1e-6)
-        np.testing.assert_allclose(r, fd, rtol=1e-4, atol=1e-12 * np.abs(fd).max())
+        assert_matches_central_differences(scalars, x0, i, r)
 
 
 def test_mu_i_between_constant_viscosity_and_inviscid_at_the_surface():

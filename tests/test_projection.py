@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import central_difference, fitted_order, rms_on
+from helpers import assert_matches_central_differences, fitted_order, rms_on
 
 import jaxflow as jf
 
@@ -153,21 +153,10 @@ def test_forward_and_reverse_mode_agree(observables_of):
 
 @pytest.mark.parametrize("argnum", [0, 1], ids=["nu", "delta"])
 def test_gradients_match_central_differences(observables_of, argnum):
-    # Relative FD step 1e-6: truncation error O(1e-12); round-off ~1e-14 accumulated over the run
-    # divided by the step, ~1e-8. The solution is piecewise smooth in the parameters (projection
-    # and cell activations are kinks about 1e-4 apart in relative parameter), so a 1e-6 stencil
-    # sits inside one smooth piece; rtol 1e-4 keeps two orders of margin over what we observe.
+    # Step, tolerance and their justification: helpers.assert_matches_central_differences.
     scalars, nu, delta = observables_of
-    x0 = (nu, delta)
-    ad = np.asarray(jax.jacrev(scalars, argnums=argnum)(nu, delta))
-
-    def f(x):
-        args = list(x0)
-        args[argnum] = x
-        return scalars(*args)
-
-    fd = central_difference(f, x0[argnum], 1e-6)
-    np.testing.assert_allclose(ad, fd, rtol=1e-4, atol=1e-12 * np.abs(fd).max())
+    ad = jax.jacrev(scalars, argnums=argnum)(nu, delta)
+    assert_matches_central_differences(scalars, (nu, delta), argnum, ad)
 
 
 def test_interface_reaches_the_bed_at_24_degrees_with_nu_1e4():

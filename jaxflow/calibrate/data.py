@@ -208,13 +208,9 @@ def load_dataset(folder) -> Dataset:
 
 
 def _nth_table_line(toml, kind, k):
-    line = 0
-    for _ in range(k + 1):
-        found = toml.line_of(f"[[{kind}]]".strip("[]"), line)
-        if found is None:
-            return line
-        line = found
-    return line - 1 if line else 0
+    """0-based index of the line holding the k-th [[kind]] header (errors are looked up after)."""
+    headers = [i for i, line in enumerate(toml.lines) if line.strip() == f"[[{kind}]]"]
+    return headers[k] if k < len(headers) else 0
 
 
 def _file(toml, item, kind, at):

@@ -18,7 +18,6 @@ not constrain: the record says so and gives the null direction.
 from __future__ import annotations
 
 import json
-import math
 import os
 import pathlib
 import sys
@@ -86,6 +85,8 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
         value, grad = optax.value_and_grad_from_state(misfit.value)(x, state=state)
         updates, state = opt.update(grad, state, x, value=value, grad=grad,
                                     value_fn=misfit.value)
+        # the line search has already evaluated the misfit at the new point: reuse it
+        value = optax.tree_utils.tree_get(state, "value")
         return optax.apply_updates(x, updates), state, value, grad
 
     log(f"jaxflow calibrate: {campaign.path}: {len(campaign.dataset.slopes)} slopes, "
@@ -109,7 +110,7 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
     previous = history[-1]["misfit"] if history else float(f0)
     for k in range(done, campaign.steps):
         x, state, value, grad = step(x, state)
-        value = float(misfit.value(x))
+        value = float(value)
         p = np.asarray(misfit.to_physical(x))
         gnorm = float(jnp.linalg.norm(grad))
         history.append({"step": k + 1, "misfit": value,
@@ -174,7 +175,3 @@ def _load_checkpoint(path, template, names):
             raise ValueError(f"--resume: {path} belongs to a campaign with parameters "
                              f"{list(history[-1]['parameters'])}, not {list(names)}")
         return jnp.asarray(data["x"]), state, int(data["step"]), history
-
-
-def finite_or_none(x):
-    return x if x is not None and math.isfinite(x) else None
