@@ -22,6 +22,7 @@ from jaxflow.rheology import MuI as MuI  # noqa: E402
 from jaxflow.scene import Scene as Scene  # noqa: E402
 from jaxflow.scene import source_term as source_term  # noqa: E402
 from jaxflow.simulate import simulate as simulate  # noqa: E402
+from jaxflow.simulate import simulate_batch as simulate_batch  # noqa: E402
 from jaxflow.solution import Solution as Solution  # noqa: E402
 from jaxflow.timegrid import Plan as Plan  # noqa: E402
 from jaxflow.timegrid import plan as plan  # noqa: E402
@@ -30,5 +31,5 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BagnoldProfile", "ConstantViscosity", "ExponentialProfile", "Inviscid", "LinearProfile", "MuI",
-    "Plan", "Scene", "Solution", "analytic", "plan", "simulate", "source_term",
+    "Plan", "Scene", "Solution", "analytic", "plan", "simulate", "simulate_batch", "source_term",
 ]

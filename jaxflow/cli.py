@@ -1,4 +1,4 @@
-"""Command line: ``jaxflow simulate``.
+"""Command line: ``jaxflow simulate | calibrate | figures | bench``.
 
 Errors in the input end the program with exit code 2 and one line naming the parameter, its value
 and the valid range; no output file is written unless the whole run succeeded (files are written
@@ -89,6 +89,10 @@ def build_parser():
     f = sub.add_parser("figures", help="recompute the paper's Figures 5, 10-16 and Table 1")
     f.add_argument("--out", default="figures", help="output folder (figures)")
     f.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    b = sub.add_parser("bench", help="time a forward run and a gradient against a C loop")
+    b.add_argument("--quick", action="store_true", help="fewer repetitions (under a minute)")
+    b.add_argument("--json", metavar="PATH", help="write the measurements as JSON")
+    b.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     return parser
 
 
@@ -230,6 +234,29 @@ def run_figures(args, log):
     return 0
 
 
+def run_bench(args, log):
+    from jaxflow import bench
+
+    if args.json and os.path.isdir(args.json):
+        raise ValueError(f"output path {args.json!r} is a folder")
+    record = bench.run(quick=args.quick, log=log)
+    f, g = record["forward"], record["gradient"]
+    c = (f"C {f['c_ms']:.1f} ms, JAX/C = {f['ratio_vs_c']:.2f}" if f["c_ms"] is not None
+         else f"C: {f['c_compiler']}")
+    log(f"jaxflow bench: forward JAX {f['jax_ms']:.1f} ms, {c}, NumPy {f['numpy_ms']:.0f} ms; "
+        f"value_and_grad / value = {g['ratio_value_and_grad_vs_value']:.2f}; batch of "
+        f"{record['batch']['size']}: {record['batch']['per_simulation_ms']:.1f} ms per run")
+    if args.json:
+        def dump(tmp):
+            with open(tmp, "w") as out:
+                json.dump(record, out, indent=1)
+        os.replace(_atomic_write(args.json, dump), args.json)
+        log(f"jaxflow bench: wrote {args.json}")
+    else:
+        print(json.dumps(record, indent=1))
+    return 0
+
+
 def main(argv=None):
     args = build_parser().parse_args(argv)
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
@@ -238,6 +265,8 @@ def main(argv=None):
             return run_figures(args, log)
         if args.command == "calibrate":
             return run_calibrate(args, log)
+        if args.command == "bench":
+            return run_bench(args, log)
         return run_simulate(args, log)
     except ValueError as err:
         print(f"jaxflow {args.command}: error: {err}", file=sys.stderr)

@@ -8,6 +8,7 @@ finite.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -101,6 +102,45 @@ def interface_position(U, h, C0):
     return jnp.clip(b, 0.0, h)
 
 
+WINDOW = 8  # cells: the ramp of eq. (32)'s weights spans 1-4 cells on a resolved profile
+
+
+def interface_positions(U, h, C0):
+    """:func:`interface_position` of each row of U (shape (K, nz)), computed on a window [m].
+
+    Only the cells where the ramp weights w_j differ from zero contribute to the sum, and on a
+    profile that has formed they are the few cells above the first one past the threshold. The
+    sum is therefore taken over WINDOW cells from that cell, which spares the square roots of
+    all the others; the resting floor is summed over all cells (it needs no square root). Where
+    a row has a cell above the window that is not yet fully weighted (U < 4 C0 dZ^2 / 2), the
+    window would miss a term and the whole block falls back to the full sum, so the result is
+    always that of :func:`interface_position` (up to the order of summation).
+    """
+    K, nz = U.shape
+    if nz <= WINDOW:
+        return jax.vmap(interface_position, (0, None, None))(U, h, C0)
+    dz = h / nz
+    threshold = 0.5 * C0 * dz**2
+    start = jnp.minimum(jnp.argmax(U > threshold, axis=1), nz - WINDOW)  # psi = 0 below start
+    cells = jnp.arange(nz)
+    fits = jnp.all((U >= 4.0 * threshold) | (cells[None, :] < start[:, None] + WINDOW))
+
+    def windowed(U):
+        j = start[:, None] + jnp.arange(WINDOW)[None, :]
+        u = jnp.take_along_axis(U, j, axis=1)
+        psi = _ramp(u / threshold)
+        w = jnp.diff(psi, prepend=0.0, axis=1)
+        b_j = (j + 0.5) * dz - safe_sqrt(2.0 * u / C0)
+        last = jnp.where(start + WINDOW == nz, psi[:, -1], 1.0)
+        b = jnp.sum(w * b_j, axis=1) + (1.0 - last) * h
+        return jnp.clip(jnp.maximum(b, jax.vmap(resting_floor, (0, None, None))(
+            U, h, threshold)), 0.0, h)
+
+    def full(U):
+        return jax.vmap(interface_position, (0, None, None))(U, h, C0)
+    return jax.lax.cond(fits, windowed, full, U)
+
+
 def resting_floor(U, h, threshold):
     """A lower bound for the interface from the cells that are (nearly) at rest [m].
 
@@ -122,6 +162,12 @@ INTERFACES = {
     "continuous": interface_position,
     "eq32": interface_position_eq32,
     "eq31": lambda U, h, C0: interface_first_moving_cell(U, h),
+}
+#: The same reconstructions applied to every row of a (K, nz) block of profiles.
+BATCHED_INTERFACES = {
+    "continuous": interface_positions,
+    "eq32": jax.vmap(interface_position_eq32, (0, None, None)),
+    "eq31": jax.vmap(INTERFACES["eq31"], (0, None, None)),
 }
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 
 from jaxflow import timegrid
@@ -35,3 +37,45 @@ def simulate(scene, *, plan=None, **settings):
 
 _TRACED = ("simulate() needs concrete parameters to plan its time grid; under jax.grad/jit build "
            "the plan first: plan = jaxflow.plan(scene, ...); simulate(scene, plan=plan)")
+
+
+def simulate_batch(scenes, plan, *, devices=None):
+    """Simulate many scenes on one plan at once: ``vmap`` over the batch, sharded over devices.
+
+    scenes: a sequence of :class:`~jaxflow.scene.Scene` of the same structure (same profile and
+    rheology types), e.g. a parameter sweep or several slopes; plan: a
+    :class:`~jaxflow.timegrid.Plan` valid for every scene (build it for the scene needing the smallest step and the longest run);
+    devices: the devices to shard the batch over (default: all of ``jax.devices()``); the batch is
+    padded to a multiple of their number. Returns one :class:`~jaxflow.solution.Solution` whose
+    leaves have a leading batch axis. Under ``vmap`` every scene runs the whole plan (the skip of
+    the blocks after the stop becomes a select), so a batch costs n_steps per scene.
+    """
+    import numpy as np
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    scenes = list(scenes)
+    if not scenes:
+        raise ValueError("simulate_batch: scenes is empty; give at least one Scene")
+    for k, scene in enumerate(scenes):
+        validate(scene)
+        timegrid.check_plan(scene, plan)
+        if plan.scheme == "projection" and plan.stepping == "explicit":
+            dz = float(scene.h) / plan.nz
+            courant = 2.0 * float(scene.rheology.viscosity_bound(scene)) * plan.dt / dz**2
+            if courant > 1.0 + 1e-12:
+                raise ValueError(f"simulate_batch: scene {k} needs courant = {courant:.4g} on "
+                                 f"this plan; valid range (0, 1] (plan for the scene with the "
+                                 f"largest viscosity)")
+    devices = list(jax.devices() if devices is None else devices)
+    n = len(scenes)
+    padded = scenes + [scenes[-1]] * (-n % len(devices))
+    stacked = jax.tree_util.tree_map(lambda *leaves: jax.numpy.stack(leaves), *padded)
+    mesh = Mesh(np.array(devices), ("batch",))
+    stacked = jax.device_put(stacked, NamedSharding(mesh, PartitionSpec("batch")))
+    solutions = _batched(SOLVERS[plan.scheme], plan)(stacked)
+    return jax.tree_util.tree_map(lambda x: x[:n], solutions)
+
+
+@functools.lru_cache(maxsize=32)
+def _batched(solver, plan):
+    return jax.jit(jax.vmap(lambda scene: solver(scene, plan)))

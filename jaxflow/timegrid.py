@@ -31,6 +31,10 @@ MAX_STEPS = 5_000_000  # a longer projection run is refused (memory for b(t), an
 SCHEMES = ("auto", "analytic", "projection", "moving-interface")
 DTYPES = ("float64", "float32")
 INTERFACE_CHOICES = ("continuous", "eq32", "eq31")
+STEPPINGS = ("explicit", "implicit")
+MAX_IMPLICIT_COURANT = 1e6  # 2 nu dt / dZ^2 of an implicit step; beyond, dt is set by t_end alone
+BLOCK_STEPS = 64  # steps per block of the projection driver (observables computed per block)
+BLOCK_CELLS = 2**20  # at most this many values of the block's profiles (8 MiB in float64)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,7 +50,11 @@ class Plan:
     the U(Z) profiles; dtype: "float64" or "float32"; courant: 2 nu_max dt / dZ^2 at the planned
     viscosity bound (projection), or the CFL number of eq. (25) (moving-interface); interface:
     reconstruction of b from U, "continuous" (default, differentiable form of eq. 32), "eq32" or
-    "eq31" (see :mod:`jaxflow.observables`; "tracked" for the moving-interface scheme).
+    "eq31" (see :mod:`jaxflow.observables`; "tracked" for the moving-interface scheme);
+    stepping: "explicit" (eq. 29 under eq. 30) or "implicit" (backward Euler and an exact obstacle
+    solve, any courant) for the projection scheme; block: steps per block of the projection
+    driver, a multiple of record_every that divides n_steps (see
+    :mod:`jaxflow.schemes.projection`).
     """
 
     scheme: str
@@ -60,6 +68,8 @@ class Plan:
     courant: float
     interface: str = "continuous"
     t_end: float = 0.0
+    stepping: str = "explicit"
+    block: int = 1
 
     @property
     def n_records(self) -> int:
@@ -111,13 +121,22 @@ def check_plan(scene, plan):
                          f"got {rheology}")
 
 
+def block_size(nz, record_every):
+    """Steps per block: about BLOCK_STEPS, a multiple of record_every, K nz <= BLOCK_CELLS."""
+    steps = max(1, min(BLOCK_STEPS, BLOCK_CELLS // nz))
+    return record_every * max(1, steps // record_every)
+
+
 def plan(scene, *, scheme="auto", nz=200, t_end=None, snapshots=None, courant=0.9,
-         record_every=1, dtype="float64", interface="continuous", dt_max=DT0) -> Plan:
+         record_every=1, dtype="float64", interface="continuous", dt_max=DT0,
+         stepping="explicit") -> Plan:
     """Fix the scheme, grid and time steps for a concrete, validated scene.
 
     nz: cells (>= 4); t_end: end time [s] (default: the stopping bound of the module docstring);
     snapshots: times [s] of U(Z) profiles (default: 0, 1/4, 1/2, 3/4 of t_end);
-    courant: 2 nu_max dt/dZ^2 in (0, 1] (eq. 30); record_every: record b every this many steps;
+    courant: 2 nu_max dt/dZ^2, in (0, 1] for explicit steps (eq. 30), up to 1e6 for implicit ones;
+    record_every: record b every this many steps; stepping: "explicit" or "implicit" (projection
+    scheme, constant viscosity);
     dtype: "float64" or "float32"; interface: "continuous", "eq32" or "eq31";
     dt_max: largest time step of the moving-interface scheme [s] (its first step, section 4.1).
     """
@@ -129,7 +148,16 @@ def plan(scene, *, scheme="auto", nz=200, t_end=None, snapshots=None, courant=0.
     validation.check_int("record_every", record_every, 1)
     validation.check_choice("dtype", dtype, DTYPES)
     validation.check_choice("interface", interface, INTERFACE_CHOICES)
-    courant = validation.check_range("courant", courant, 0.0, 1.0, low_open=True)
+    validation.check_choice("stepping", stepping, STEPPINGS)
+    if stepping == "implicit" and chosen != "projection":
+        raise ValueError(f"stepping = 'implicit' applies to the projection scheme; the scheme "
+                         f"here is '{chosen}'")
+    if stepping == "implicit" and not isinstance(scene.rheology, ConstantViscosity):
+        raise ValueError(f"stepping = 'implicit' supports rheology 'constant' only; got "
+                         f"'{scene.rheology.name}' (use stepping = 'explicit')")
+    courant = validation.check_range(
+        "courant", courant, 0.0, 1.0 if stepping == "explicit" else MAX_IMPLICIT_COURANT,
+        low_open=True)
     if t_end is None:
         t_bound = float(analytic.stopping_time(scene))
         t_end = min(1.01 * t_bound, MAX_TIME) if math.isfinite(t_bound) else MAX_TIME
@@ -167,13 +195,14 @@ def plan(scene, *, scheme="auto", nz=200, t_end=None, snapshots=None, courant=0.
             f"nu_max = {nu_max:g} m^2/s with nz = {nz} needs {n_steps} time steps of "
             f"{dt_cfl:.3g} s (CFL condition, eq. 30) to reach t_end = {t_end:g} s; at most "
             f"{MAX_STEPS} are allowed: use fewer cells or a shorter t_end")
-    n_steps = record_every * math.ceil(n_steps / record_every)
+    block = block_size(nz, record_every) if chosen == "projection" else record_every
+    n_steps = block * math.ceil(n_steps / block)
     dt = t_end / n_steps
-    if extra_steps:
-        n_steps += extra_steps * record_every
+    if extra_steps:  # the stopping bound is reached inside the run, not on its last step
+        n_steps += block * math.ceil(extra_steps * record_every / block)
     return Plan(
         scheme=chosen, reason=reason, nz=nz, n_steps=n_steps, dt=dt, record_every=record_every,
         snapshot_times=checked(snapshots, n_steps * dt), dtype=dtype,
         courant=2.0 * nu_max * dt / dz**2,
-        interface=interface, t_end=n_steps * dt,
+        interface=interface, t_end=n_steps * dt, stepping=stepping, block=block,
     )

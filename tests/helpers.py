@@ -14,13 +14,16 @@ def central_difference(f, x, rel_step):
     return (np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2.0 * e)
 
 
-def assert_matches_central_differences(scalars, x0, argnum, ad, rel_step=1e-6, rtol=1e-4):
+def assert_matches_central_differences(scalars, x0, argnum, ad, rel_step=1e-8, rtol=1e-4):
     """AD derivatives ``ad`` of scalars(*x0) w.r.t. argument ``argnum`` against central FD.
 
-    Relative step 1e-6: truncation O(1e-12); round-off accumulated over a run divided by the step,
-    ~1e-8. The discrete map is piecewise smooth (kinks of the projection and of cell activations,
-    about 1e-4 apart in relative parameter), so the stencil sits inside one smooth piece; rtol 1e-4
-    keeps two orders of margin over what is observed.
+    The discrete map is piecewise smooth: the projection max(., 0) and the cell activations put
+    kinks about 1e-4 apart in relative parameter, and a stencil that straddles one measures the
+    average slope of two pieces (one-sided differences at relative step 1e-6 were seen to differ
+    by 6e-4 relative next to such a kink, while steps of 3e-8 agreed with AD to 1e-9). Relative
+    step 1e-8 keeps the stencil inside one smooth piece except with probability ~1e-4, with
+    truncation O(1e-16) and round-off (eps |f| / (step |f'|)) about 1e-9 relative for the
+    observables tested; rtol 1e-4 is then five orders above the expected FD error.
     """
     def along(x):
         args = list(x0)

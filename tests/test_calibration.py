@@ -140,13 +140,15 @@ def misfit(request, tmp_path_factory):
 
 
 def test_misfit_gradient_matches_central_differences(misfit):
-    # Physical units (m^2/s, deg); relative step 1e-6: inside one smooth piece of the discrete
-    # map (its kinks are ~1e-4 apart in relative parameter), truncation ~1e-12, round-off of a
-    # misfit of 1e5 summed over ~200 residuals ~1e-9 relative; rtol 1e-4.
+    # Physical units (m^2/s, deg); relative step 1e-8, as in
+    # helpers.assert_matches_central_differences: the discrete map has kinks ~1e-4 apart in
+    # relative parameter, and a stencil of relative width 1e-6 was seen to straddle one (FD off by
+    # 2.7e-4); at 1e-8 truncation is negligible and the round-off of a misfit of ~1e5 summed over
+    # ~200 residuals is ~1e-8 relative; rtol 1e-4.
     m, p0, f = misfit
     g = np.asarray(jax.grad(m.value_physical)(p0))
     for i in range(len(p0)):
-        e = 1e-6 * abs(float(p0[i]))
+        e = 1e-8 * abs(float(p0[i]))
         fd = (float(f(p0.at[i].add(e))) - float(f(p0.at[i].add(-e)))) / (2 * e)
         assert g[i] == pytest.approx(fd, rel=1e-4)
 

@@ -3,7 +3,8 @@
 Optimiser: L-BFGS with a zoom line search (``optax.lbfgs``). The misfit is a deterministic, smooth
 (piecewise) function of two or three parameters: a quasi-Newton method with a line search converges
 in tens of iterations without a learning rate to tune, where first-order methods such as Adam need
-hundreds of steps and a tuned step size. Gradients come from reverse mode through the scan.
+hundreds of steps and a tuned step size. Gradients come from forward mode
+(:meth:`~jaxflow.calibrate.model.Misfit.objective`).
 
 Convergence: the relative decrease of the misfit over a step falls below ``tolerance``, or the
 gradient in the unconstrained variables falls below 1e-10 in norm.
@@ -76,15 +77,15 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
     p0 = misfit.initial()
     x0 = misfit.to_unconstrained(p0)
 
-    value_and_grad = jax.jit(jax.value_and_grad(misfit.value))
-    grad_physical = jax.jit(jax.grad(misfit.value_physical))
+    value_and_grad = jax.jit(jax.value_and_grad(misfit.objective))
+    grad_physical = jax.jit(jax.jacfwd(misfit.value_physical))
     opt = optax.lbfgs()
 
     @jax.jit
     def step(x, state):
-        value, grad = optax.value_and_grad_from_state(misfit.value)(x, state=state)
+        value, grad = optax.value_and_grad_from_state(misfit.objective)(x, state=state)
         updates, state = opt.update(grad, state, x, value=value, grad=grad,
-                                    value_fn=misfit.value)
+                                    value_fn=misfit.objective)
         # the line search has already evaluated the misfit at the new point: reuse it
         value = optax.tree_utils.tree_get(state, "value")
         return optax.apply_updates(x, updates), state, value, grad

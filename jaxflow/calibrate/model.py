@@ -135,7 +135,39 @@ class Misfit:
         r = self.residuals_physical(values)
         return jnp.sum(r * r)
 
+    def objective(self, x):
+        """The misfit at unconstrained x, whose reverse-mode derivative is computed in forward mode.
+
+        With a handful of free parameters, one forward run carrying one tangent per parameter
+        (``jax.jacfwd``, the tangents batched) costs less than reverse mode, which runs the scan
+        forward, recomputes each checkpointed block and then runs it backwards; forward mode also
+        stores nothing along the run, so memory does not grow with the number of steps. A custom
+        VJP makes every reverse-mode caller (``jax.grad``, the Optax line search) take this path.
+        The ratio to the misfit alone is measured by ``jaxflow bench``.
+        """
+        return _forward_mode_gradient(self.value)(x)
+
     def simulate(self, theta, values, snapshots=None):
         """A forward run at one slope for plotting (its own plan, to the layer's stop)."""
         scene = self.scene(theta, [float(v) for v in values])
         return jf.simulate(scene, nz=self.campaign.nz, snapshots=snapshots)
+
+
+def _forward_mode_gradient(f):
+    """f: R^n -> R with a custom VJP whose gradient comes from ``jax.jacfwd``."""
+    @jax.custom_vjp
+    def g(x):
+        return f(x)
+
+    def forward(x):
+        def twice(x):
+            v = f(x)
+            return v, v
+        grad, value = jax.jacfwd(twice, has_aux=True)(x)
+        return value, grad
+
+    def backward(grad, cotangent):
+        return (cotangent * grad,)
+
+    g.defvjp(forward, backward)
+    return g
