@@ -44,7 +44,8 @@ def simulate_batch(scenes, plan, *, devices=None):
 
     scenes: a sequence of :class:`~jaxflow.scene.Scene` of the same structure (same profile and
     rheology types), e.g. a parameter sweep or several slopes; plan: a
-    :class:`~jaxflow.timegrid.Plan` valid for every scene (build it for the scene needing the smallest step and the longest run);
+    :class:`~jaxflow.timegrid.Plan` valid for every scene (build it for the scene needing the
+    smallest step and the longest run);
     devices: the devices to shard the batch over (default: all of ``jax.devices()``); the batch is
     padded to a multiple of their number. Returns one :class:`~jaxflow.solution.Solution` whose
     leaves have a leading batch axis. Under ``vmap`` every scene runs the whole plan (the skip of
