@@ -59,16 +59,24 @@ def build_parser():
                    help="mu(I) large-I friction angle [deg] (28); mu-i rheology only")
     s.add_argument("--scheme", choices=("auto", "analytic", "projection", "moving-interface"),
                    default="auto", help="(auto: exact for inviscid, projection otherwise)")
-    s.add_argument("--nz", type=int, default=200, help="number of cells (200)")
+    s.add_argument("--preset", choices=("fast", "default", "fine"), default="default",
+                   help="accuracy preset for nz, courant, stepping and dtype (default); see "
+                        "docs/speed_accuracy.md for each one's error and cost")
+    s.add_argument("--nz", type=int, default=None, help="number of cells (preset: 200)")
+    s.add_argument("--stepping", choices=("explicit", "implicit"), default=None,
+                   help="projection time step: explicit eq. (29) or implicit backward Euler with "
+                        "an exact obstacle solve, constant nu only (preset: explicit)")
     s.add_argument("--t-end", type=float, default=None,
                    help="end time [s] (default: until the layer stops, at most 100 s)")
     s.add_argument("--snapshots", type=_times, default=None,
                    help="times [s] of U(Z) profiles, e.g. 0,0.5,1 (default: 0, 1/4, 1/2, 3/4 of "
                         "the run)")
-    s.add_argument("--dtype", choices=("float64", "float32"), default="float64")
-    s.add_argument("--courant", type=float, default=0.9,
-                   help="CFL number in (0, 1] (0.9): 2 nu dt/dZ^2 of eq. (30) for the projection "
-                        "scheme, eq. (25) for the moving-interface scheme")
+    s.add_argument("--dtype", choices=("float64", "float32"), default=None,
+                   help="(preset: float64)")
+    s.add_argument("--courant", type=float, default=None,
+                   help="2 nu dt/dZ^2 (preset: 0.9): in (0, 1] for explicit steps (eq. 30), up to "
+                        "1e6 for implicit ones; the CFL number of eq. (25) for the "
+                        "moving-interface scheme")
     s.add_argument("--dt-max", type=float, default=1e-4,
                    help="largest (and first) step of the moving-interface scheme [s] (1e-4)")
     s.add_argument("--record-every", type=int, default=1,
@@ -142,9 +150,10 @@ def run_simulate(args, log):
         if path and os.path.isdir(path):
             raise ValueError(f"output path {path!r} is a folder")
     scene = scene_from_args(args)
-    plan = jf.plan(scene, scheme=args.scheme, nz=args.nz, t_end=args.t_end,
+    plan = jf.plan(scene, scheme=args.scheme, preset=args.preset, nz=args.nz, t_end=args.t_end,
                    snapshots=args.snapshots, courant=args.courant, record_every=args.record_every,
-                   dtype=args.dtype, interface=args.interface, dt_max=args.dt_max)
+                   dtype=args.dtype, interface=args.interface, dt_max=args.dt_max,
+                   stepping=args.stepping)
     steps = (f"steps of at most {plan.dt:.3g} s" if plan.scheme == "moving-interface"
              else f"{plan.n_steps} steps of {plan.dt:.3g} s")
     log(f"jaxflow: {plan.reason}; nz = {plan.nz}, {steps} to t = {plan.t_end:.4g} s")

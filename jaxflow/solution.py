@@ -62,5 +62,6 @@ class Solution:
                 "nz": self.plan.nz, "n_steps": self.plan.n_steps, "dt": self.plan.dt,
                 "t_end": self.plan.t_end, "record_every": self.plan.record_every,
                 "courant": float(self.courant), "dtype": self.plan.dtype,
+                "stepping": self.plan.stepping,
             },
         }

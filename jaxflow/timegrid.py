@@ -36,6 +36,14 @@ MAX_IMPLICIT_COURANT = 1e6  # 2 nu dt / dZ^2 of an implicit step; beyond, dt is 
 BLOCK_STEPS = 64  # steps per block of the projection driver (observables computed per block)
 BLOCK_CELLS = 2**20  # at most this many values of the block's profiles (8 MiB in float64)
 
+#: Named accuracy presets of the projection scheme, from the measured speed/accuracy front
+#: (docs/speed_accuracy.md, where each one's error and cost are reported).
+PRESETS = {
+    "fast": dict(nz=50, courant=0.9, stepping="explicit", dtype="float64"),
+    "default": dict(nz=200, courant=0.9, stepping="explicit", dtype="float64"),
+    "fine": dict(nz=800, courant=0.9, stepping="explicit", dtype="float64"),
+}
+
 
 @dataclasses.dataclass(frozen=True)
 class Plan:
@@ -54,7 +62,8 @@ class Plan:
     stepping: "explicit" (eq. 29 under eq. 30) or "implicit" (backward Euler and an exact obstacle
     solve, any courant) for the projection scheme; block: steps per block of the projection
     driver, a multiple of record_every that divides n_steps (see
-    :mod:`jaxflow.schemes.projection`).
+    :mod:`jaxflow.schemes.projection`); stop_early: skip the blocks after the stop (the outputs
+    are the same either way; False only measures what the skip saves).
     """
 
     scheme: str
@@ -70,6 +79,7 @@ class Plan:
     t_end: float = 0.0
     stepping: str = "explicit"
     block: int = 1
+    stop_early: bool = True
 
     @property
     def n_records(self) -> int:
@@ -127,10 +137,13 @@ def block_size(nz, record_every):
     return record_every * max(1, steps // record_every)
 
 
-def plan(scene, *, scheme="auto", nz=200, t_end=None, snapshots=None, courant=0.9,
-         record_every=1, dtype="float64", interface="continuous", dt_max=DT0,
-         stepping="explicit") -> Plan:
+def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapshots=None,
+         courant=None, record_every=1, dtype=None, interface="continuous", dt_max=DT0,
+         stepping=None) -> Plan:
     """Fix the scheme, grid and time steps for a concrete, validated scene.
+
+    preset: "fast", "default" or "fine" (:data:`PRESETS`): values of nz, courant, stepping and
+    dtype for the settings left at None (default: nz = 200, courant = 0.9, explicit, float64).
 
     nz: cells (>= 4); t_end: end time [s] (default: the stopping bound of the module docstring);
     snapshots: times [s] of U(Z) profiles (default: 0, 1/4, 1/2, 3/4 of t_end);
@@ -143,7 +156,15 @@ def plan(scene, *, scheme="auto", nz=200, t_end=None, snapshots=None, courant=0.
     from jaxflow.scene import validate
 
     validate(scene)
+    validation.check_choice("preset", preset, tuple(PRESETS))
+    given = dict(nz=nz, courant=courant, stepping=stepping, dtype=dtype)
+    settings = {k: PRESETS[preset][k] if v is None else v for k, v in given.items()}
+    nz, courant, stepping, dtype = (settings[k] for k in ("nz", "courant", "stepping", "dtype"))
     chosen, reason = choose_scheme(scene, scheme)
+    if chosen != "projection" and given["stepping"] is None:
+        stepping = "explicit"
+    if chosen == "moving-interface" and given["courant"] is None:
+        courant = 0.9
     validation.check_int("nz", nz, 4, 1_000_000)
     validation.check_int("record_every", record_every, 1)
     validation.check_choice("dtype", dtype, DTYPES)

@@ -68,11 +68,16 @@ def uncertainty(misfit, values):
     return se, cov / np.outer(se, se), None, J
 
 
-def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_every=1):
-    """Fit ``campaign``; returns the JSON-ready record (and writes it to ``json_path``)."""
+def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_every=1,
+              economical=True):
+    """Fit ``campaign``; returns the JSON-ready record (and writes it to ``json_path``).
+
+    economical: simulate each slope only as far as its data need (see
+    :class:`~jaxflow.calibrate.model.Misfit`); False only to measure what that saves.
+    """
     log = log or (lambda msg: print(msg, file=sys.stderr))
     start = time.perf_counter()
-    misfit = Misfit(campaign)
+    misfit = Misfit(campaign, economical=economical)
     names = misfit.names
     p0 = misfit.initial()
     x0 = misfit.to_unconstrained(p0)

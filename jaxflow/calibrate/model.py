@@ -7,11 +7,14 @@ for nu. Each slope has its own static plan (a static argument of the jitted solv
 per campaign at the corner of the parameter box that needs the smallest time step and the longest
 run (nu and mu2 at their upper bounds, delta at its lower bound), so that the CFL condition holds
 everywhere in the box. A slope is simulated only as far as its last observation, or until the
-layer has stopped when a stopping time is observed.
+layer has stopped when a stopping time is observed; b(t) is reconstructed at every step only for a
+slope where b(t) is observed, and the steps after the stop are skipped (``economical=False``
+turns all three off, to measure what they save: ``benchmarks/run_length.py``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -20,6 +23,7 @@ import numpy as np
 
 import jaxflow as jf
 from jaxflow.observables import threshold_height
+from jaxflow import timegrid
 from jaxflow.timegrid import MAX_TIME
 
 DEFAULTS = {"h": 0.02, "b0": 0.005, "initial_profile": "linear", "alpha1": 70.0, "alpha2": 0.1,
@@ -30,8 +34,9 @@ DEFAULTS = {"h": 0.02, "b0": 0.005, "initial_profile": "linear", "alpha1": 70.0,
 class Misfit:
     """Residuals and misfit of a :class:`~jaxflow.calibrate.campaign.Campaign`."""
 
-    def __init__(self, campaign):
+    def __init__(self, campaign, economical=True):
         self.campaign = campaign
+        self.economical = economical
         self.names = campaign.names
         self.inputs = {**DEFAULTS, **campaign.dataset.scene, **campaign.fixed}
         self.low = np.array([p.low for p in campaign.free])
@@ -89,8 +94,18 @@ class Misfit:
             t_end = max(1.01 * bound, last) if math.isfinite(bound) else MAX_TIME
         else:
             t_end = last if last > 0.0 else None
+        # b(t) at every step only where b(t) is observed; otherwise once per block (the stop and
+        # the profiles do not depend on it)
+        every = 1 if any(not o.threshold for o in interface) else timegrid.BLOCK_STEPS
         plan = jf.plan(planning, nz=c.nz, t_end=t_end, snapshots=tuple(snap_times),
-                       courant=c.courant)
+                       courant=c.courant, record_every=every)
+        if not self.economical:  # the same steps, continued to the stopping bound, all recorded
+            bound = float(jf.analytic.stopping_time(planning))
+            bound = 1.01 * bound if math.isfinite(bound) else MAX_TIME
+            block = timegrid.block_size(c.nz, 1)
+            n = max(plan.n_steps, block * math.ceil(bound / plan.dt / block))
+            plan = dataclasses.replace(plan, n_steps=n, t_end=n * plan.dt, record_every=1,
+                                       block=block, stop_early=False)
         index = {t: k for k, t in enumerate(snap_times)}
         return {"theta": theta, "plan": plan, "interface": interface, "velocity": velocity,
                 "stops": stops, "snap_index": index}

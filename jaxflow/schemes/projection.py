@@ -196,6 +196,8 @@ def solve(scene, plan):
         return (U, m0, t_stop, b_prev, buf, i + 1), jnp.full(K // every, h, dtype)
 
     def block(carry, slots):
+        if not plan.stop_early:
+            return run_block(carry, slots)
         return jax.lax.cond(jnp.isfinite(carry[2]), skip_block, run_block, carry, slots)
 
     U0 = scene.initial_velocity(Z)

@@ -1,0 +1,160 @@
+"""What modelling only what is needed saves: the skip after the stop and the data-limited runs.
+
+    python benchmarks/run_length.py            # writes docs/run_length.md and .json
+
+1. A forward run (constant nu, nz = 200, theta = 22 deg, nu = 5e-5) to the default end time (the
+   inviscid stopping bound, eq. 17), with and without skipping the blocks after the stop: the
+   outputs must be identical, and the wall times are medians of interleaved repetitions.
+2. The misfit and its gradient for the bundled campaigns, ``Misfit(economical=True)`` (each slope
+   simulated only as far as its data need, b(t) only where observed, no steps after the stop)
+   against ``economical=False`` (every slope run to the stopping bound at the box corner, b(t) at
+   every step, no skip).
+3. Whole calibrations (``jaxflow.calibrate.calibrate``) of the quick-start and Table 1 campaigns,
+   both ways: wall time, and the fitted parameters (which must agree).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import platform
+import sys
+import time
+
+import jax
+import numpy as np
+
+import jaxflow as jf
+from jaxflow.bench import interleaved
+from jaxflow.calibrate import calibrate, load_campaign
+from jaxflow.calibrate.model import Misfit
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+CAMPAIGNS = ("quickstart.toml", "lusso2017_stopping_times.toml")
+REPEATS = 11
+
+
+def forward():
+    scene = jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(5e-5))
+    plan = jf.plan(scene, nz=200)
+    full = dataclasses.replace(plan, stop_early=False)
+    a, b = jf.simulate(scene, plan=plan), jf.simulate(scene, plan=full)
+    same = bool(np.array_equal(np.asarray(a.b), np.asarray(b.b))
+                and np.array_equal(np.asarray(a.U), np.asarray(b.U))
+                and float(a.t_stop) == float(b.t_stop))
+    times = interleaved({
+        "skip": lambda: jax.block_until_ready(jf.simulate(scene, plan=plan)),
+        "no_skip": lambda: jax.block_until_ready(jf.simulate(scene, plan=full))}, REPEATS)
+    return {"n_steps": plan.n_steps, "t_end_s": plan.t_end, "t_stop_s": float(a.t_stop),
+            "identical_outputs": same, "skip_ms": 1e3 * times["skip"],
+            "no_skip_ms": 1e3 * times["no_skip"], "saving": 1.0 - times["skip"] / times["no_skip"]}
+
+
+def misfits(name):
+    campaign = load_campaign(ROOT / "calibration" / name)
+    out = {}
+    fns = {}
+    for economical in (True, False):
+        m = Misfit(campaign, economical=economical)
+        x = m.to_unconstrained(m.initial())
+        key = "economical" if economical else "full"
+        value, grad = jax.jit(m.value), jax.jit(jax.value_and_grad(m.objective))
+        out[key] = {"steps_per_slope": [g["plan"].n_steps for g in m.groups],
+                    "record_every": [g["plan"].record_every for g in m.groups],
+                    "misfit": float(value(x))}
+        jax.block_until_ready(grad(x))
+        fns[f"{key}_value"] = lambda v=value, x=x: jax.block_until_ready(v(x))
+        fns[f"{key}_value_and_grad"] = lambda g=grad, x=x: jax.block_until_ready(g(x))
+    times = interleaved(fns, REPEATS)
+    for key in ("economical", "full"):
+        out[key]["value_ms"] = 1e3 * times[f"{key}_value"]
+        out[key]["value_and_grad_ms"] = 1e3 * times[f"{key}_value_and_grad"]
+    out["misfit_relative_difference"] = abs(out["economical"]["misfit"] - out["full"]["misfit"]) \
+        / abs(out["full"]["misfit"])
+    return out
+
+
+def calibrations(name):
+    campaign = load_campaign(ROOT / "calibration" / name)
+    out = {}
+    for economical in (True, False):
+        record = calibrate(campaign, log=lambda msg: None, economical=economical)
+        out["economical" if economical else "full"] = {
+            "wall_time_s": record["wall_time_s"], "steps": record["steps"],
+            "parameters": record["parameters"], "misfit": record["misfit"]}
+    out["saving"] = 1.0 - out["economical"]["wall_time_s"] / out["full"]["wall_time_s"]
+    return out
+
+
+def main():
+    log = lambda msg: print(msg, file=sys.stderr)  # noqa: E731
+    record = {"machine": {"platform": platform.platform(), "jax": jax.__version__,
+                          "device": str(jax.devices()[0])},
+              "statistic": f"median of {REPEATS} interleaved repetitions"}
+    log("run_length: forward ...")
+    record["forward"] = forward()
+    for name in CAMPAIGNS:
+        log(f"run_length: misfit of {name} ...")
+        record[f"misfit {name}"] = misfits(name)
+        log(f"run_length: calibrations of {name} ...")
+        record[f"calibrate {name}"] = calibrations(name)
+    docs = ROOT / "docs"
+    (docs / "run_length.json").write_text(json.dumps(record, indent=1))
+    (docs / "run_length.md").write_text(report(record))
+    log("run_length: wrote docs/run_length.md and docs/run_length.json")
+
+
+def report(r):
+    f = r["forward"]
+    lines = [
+        "# What modelling only what is needed saves",
+        "",
+        "Generated by `python benchmarks/run_length.py` (raw numbers: `run_length.json`); "
+        f"{r['statistic']}; machine: {r['machine']['platform']}, JAX {r['machine']['jax']}, "
+        f"{r['machine']['device']}.",
+        "",
+        "## Forward run: skipping the blocks after the stop",
+        "",
+        f"Constant nu = 5e-5 m^2/s, theta = 22 deg, nz = 200: {f['n_steps']} steps planned to "
+        f"the inviscid bound t = {f['t_end_s']:.3f} s; the layer stops at {f['t_stop_s']:.4f} s. "
+        f"Outputs identical with and without the skip: **{f['identical_outputs']}**.",
+        "",
+        "| | wall time [ms] |",
+        "| --- | --- |",
+        f"| skip after the stop (default) | {f['skip_ms']:.1f} |",
+        f"| no skip | {f['no_skip_ms']:.1f} |",
+        f"| saving | {100 * f['saving']:.0f}% |",
+        "",
+        "## Campaign misfits: each slope only as far as its data need",
+        "",
+        "| campaign | mode | steps per slope | record every | misfit [ms] | "
+        "value and gradient [ms] |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for name in CAMPAIGNS:
+        m = r[f"misfit {name}"]
+        for key in ("economical", "full"):
+            e = m[key]
+            lines.append(f"| {name} | {key} | {e['steps_per_slope']} | {e['record_every']} | "
+                         f"{e['value_ms']:.1f} | {e['value_and_grad_ms']:.1f} |")
+        lines.append(f"| {name} | misfit relative difference | | | "
+                     f"{m['misfit_relative_difference']:.1e} | |")
+    lines += ["", "## Whole calibrations", "",
+              "| campaign | mode | wall time [s] | L-BFGS steps | fitted parameters |",
+              "| --- | --- | --- | --- | --- |"]
+    for name in CAMPAIGNS:
+        c = r[f"calibrate {name}"]
+        for key in ("economical", "full"):
+            e = c[key]
+            shown = ", ".join(f"{k} = {v:.6g}" for k, v in e["parameters"].items())
+            lines.append(f"| {name} | {key} | {e['wall_time_s']:.1f} | {e['steps']} | {shown} |")
+        lines.append(f"| {name} | saving | {100 * c['saving']:.0f}% | | |")
+    lines += ["", "The economical and full misfits differ only by the coarser b(t) record of "
+              "slopes without b(t) data, which no residual uses, so their values agree to "
+              "round-off; the fitted parameters agree accordingly.", ""]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
