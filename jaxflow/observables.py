@@ -91,54 +91,30 @@ def interface_position(U, h, C0):
     time-integrated misfits that agree with finite differences.
 
     """
-    nz = U.shape[-1]
-    dz = h / nz
-    Z = (jnp.arange(nz, dtype=U.dtype) + 0.5) * dz
-    psi = _ramp(U / (0.5 * C0 * dz**2))
-    w = jnp.diff(psi, prepend=0.0)
-    b_j = Z - safe_sqrt(2.0 * U / C0)
-    b = jnp.sum(w * b_j) + (1.0 - psi[-1]) * h
-    b = jnp.maximum(b, resting_floor(U, h, 0.5 * C0 * dz**2))
-    return jnp.clip(b, 0.0, h)
-
-
-WINDOW = 8  # cells: the ramp of eq. (32)'s weights spans 1-4 cells on a resolved profile
+    return interface_positions(U[None], h, C0)[0]
 
 
 def interface_positions(U, h, C0):
-    """:func:`interface_position` of each row of U (shape (K, nz)), computed on a window [m].
+    """:func:`interface_position` of every row of U, shape (K, nz) [m].
 
-    Only the cells where the ramp weights w_j differ from zero contribute to the sum, and on a
-    profile that has formed they are the few cells above the first one past the threshold. The
-    sum is therefore taken over WINDOW cells from that cell, which spares the square roots of
-    all the others; the resting floor is summed over all cells (it needs no square root). Where
-    a row has a cell above the window that is not yet fully weighted (U < 4 C0 dZ^2 / 2), the
-    window would miss a term and the whole block falls back to the full sum, so the result is
-    always that of :func:`interface_position` (up to the order of summation).
+    Both row sums (the weighted estimates and the resting count of :func:`resting_floor`) are
+    taken by one matrix product with a vector of ones: on the CPU, XLA runs that far faster than
+    a row reduction of a fused elementwise expression, and this reconstruction is the costliest
+    part of a projection step block.
     """
-    K, nz = U.shape
-    if nz <= WINDOW:
-        return jax.vmap(interface_position, (0, None, None))(U, h, C0)
+    nz = U.shape[-1]
     dz = h / nz
     threshold = 0.5 * C0 * dz**2
-    start = jnp.minimum(jnp.argmax(U > threshold, axis=1), nz - WINDOW)  # psi = 0 below start
-    cells = jnp.arange(nz)
-    fits = jnp.all((U >= 4.0 * threshold) | (cells[None, :] < start[:, None] + WINDOW))
-
-    def windowed(U):
-        j = start[:, None] + jnp.arange(WINDOW)[None, :]
-        u = jnp.take_along_axis(U, j, axis=1)
-        psi = _ramp(u / threshold)
-        w = jnp.diff(psi, prepend=0.0, axis=1)
-        b_j = (j + 0.5) * dz - safe_sqrt(2.0 * u / C0)
-        last = jnp.where(start + WINDOW == nz, psi[:, -1], 1.0)
-        b = jnp.sum(w * b_j, axis=1) + (1.0 - last) * h
-        return jnp.clip(jnp.maximum(b, jax.vmap(resting_floor, (0, None, None))(
-            U, h, threshold)), 0.0, h)
-
-    def full(U):
-        return jax.vmap(interface_position, (0, None, None))(U, h, C0)
-    return jax.lax.cond(fits, windowed, full, U)
+    Z = (jnp.arange(nz, dtype=U.dtype) + 0.5) * dz
+    psi = _ramp(U / threshold)
+    w = jnp.diff(psi, prepend=0.0, axis=-1)
+    b_j = Z[None, :] - safe_sqrt(2.0 * U / C0)
+    x = jnp.clip(U / threshold, 0.0, 1.0)
+    terms = jnp.stack([w * b_j, 1.0 - x * x * (3.0 - 2.0 * x)], axis=-1)
+    sums = jnp.einsum("kjm,j->km", terms, jnp.ones(nz, U.dtype))
+    b = sums[:, 0] + (1.0 - psi[:, -1]) * h
+    floor = (sums[:, 1] - 1.5) * dz  # resting_floor
+    return jnp.clip(jnp.maximum(b, floor), 0.0, h)
 
 
 def resting_floor(U, h, threshold):

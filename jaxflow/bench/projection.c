@@ -4,8 +4,8 @@
  * the projection max(., 0); the stop is the first step whose pre-projection maximum is <= 0
  * (located inside the step by linear interpolation), and b is reconstructed after every step by
  * the continuous form of eq. (32) (jaxflow.observables.interface_position, with the capped C0 of
- * resolved_curvature). As in jaxflow.observables.interface_positions, square roots are taken only
- * where a ramp weight is nonzero. The loop ends at the stop. This is the reference that
+ * resolved_curvature); square roots are taken only where a ramp weight changes, as a C programmer
+ * would write it. The loop ends at the stop. This is the reference that
  * `jaxflow bench` compiles with -O3 and times against the jitted scheme; it is checked to give
  * the same b(t).
  */

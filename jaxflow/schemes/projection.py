@@ -184,8 +184,10 @@ def solve(scene, plan):
         k = jnp.argmax(stops)
         crossing = locate_crossing((i * K + step_in_block[k]) * dt, dt, m_before[k], m1[k])
         t_stop = jnp.where(jnp.isinf(t_stop) & jnp.any(stops), crossing, t_stop)
-        before = jnp.concatenate([U[None], jnp.maximum(V[:-1], 0.0)])  # U^n, n in the block
-        buf = buf.at[slots].set(before)
+
+        def write(buf):  # U^n for the steps n of the block that a snapshot needs
+            return buf.at[slots].set(jnp.concatenate([U[None], jnp.maximum(V[:-1], 0.0)]))
+        buf = jax.lax.cond(jnp.any(slots < n_rows - 1), write, lambda buf: buf, buf)
         C0 = resolved_curvature(rheology.interface_curvature(scene, jnp.maximum(h - b_prev, dz)),
                                 shear0, dz)
         b = locate_interfaces(jnp.maximum(V[every - 1::every], 0.0), C0)
