@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
-import math
+import os
 import pathlib
 
-from jaxflow.calibrate.data import SCENE_KEYS, load_dataset
-from jaxflow.calibrate.tomlcheck import Located
+from jaxflow.calibrate.data import check_scene, load_dataset
+from jaxflow.calibrate.tomlcheck import Located, finite_number, show
 
 FREE = {"constant": ("nu", "delta_deg"), "mu-i": ("delta_deg", "mu2_deg")}
 UNITS = {"nu": "m^2/s", "delta_deg": "deg", "mu2_deg": "deg"}
@@ -58,42 +58,47 @@ def load_campaign(path) -> Campaign:
     if not isinstance(head.get("dataset"), str):
         toml.fail("campaign", "[campaign] needs 'dataset', the data set folder (relative to "
                   "this file)")
-    folder = (pathlib.Path(path).parent / head["dataset"]).resolve()
+    # abspath, not resolve(): no system call, so a NUL or a symlink loop in the path reaches
+    # load_dataset as a folder that is not found (resolve() raised ValueError or RuntimeError)
+    folder = pathlib.Path(os.path.abspath(pathlib.Path(path).parent / head["dataset"]))
     try:
         dataset = load_dataset(folder)
     except ValueError as err:
-        raise ValueError(f"{toml.where('dataset')}: data set {head['dataset']!r}: {err}") from None
+        name = head["dataset"]
+        shown = f"'{name}'" if name.isprintable() else repr(name)
+        raise ValueError(f"{toml.where('dataset')}: data set {shown}: {err}") from None
     rheology = head.get("rheology", "constant")
-    if rheology not in FREE:
-        toml.fail("rheology", f"rheology = {rheology!r} is not one of: constant, mu-i")
+    if not isinstance(rheology, str) or rheology not in FREE:
+        toml.fail("rheology", f"rheology = {show(rheology)} is not one of: constant, mu-i")
     scheme = head.get("scheme", "projection")
     if scheme != "projection":
-        toml.fail("scheme", f"scheme = {scheme!r}: calibration needs gradients, which only the "
-                  "projection scheme gives (the moving-interface scheme is a reference)")
+        toml.fail("scheme", f"scheme = {show(scheme)}: calibration needs gradients, which only "
+                  "the projection scheme gives (the moving-interface scheme is a reference)")
     nz = head.get("nz", 200)
     if isinstance(nz, bool) or not isinstance(nz, int) or not 4 <= nz <= 100_000:
-        toml.fail("nz", f"nz = {nz!r} must be an integer in [4, 100000]")
+        toml.fail("nz", f"nz = {show(nz)} must be an integer in [4, 100000]")
     courant = toml.number(head, "courant", "[campaign]", 0.0, 1.0, required=False, default=0.9,
                           low_open=True)
 
-    params = doc.get("parameters", {})
+    params = toml.table(doc, "parameters", "the campaign file")
     if not params:
         toml.fail("parameters", "[parameters] must name at least one free parameter")
     toml.check_keys(params, FREE[rheology], f"[parameters] (rheology {rheology})")
-    fixed = dict(doc.get("fixed", {}))
-    toml.check_keys(fixed, SCENE_KEYS, "[fixed]")
+    fixed = dict(toml.table(doc, "fixed", "the campaign file"))
+    check_scene(toml, fixed, "[fixed]", base=dataset.scene)
     free = []
     for name, spec in params.items():
-        line = toml.line_of(name)
+        line = toml.line_of(name) or 1  # 1-based; searches below start at that line
         if not isinstance(spec, dict):
             toml.fail(name, f"{name} must be {{ initial = ..., bounds = [low, high] }}")
         toml.check_keys(spec, ("initial", "bounds"), f"parameter {name}", line - 1)
         bounds = spec.get("bounds")
-        if (not isinstance(bounds, list) or len(bounds) != 2
-                or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                           and math.isfinite(v) for v in bounds)):
-            toml.fail(name, f"{name}: bounds must be [low, high], two finite numbers")
-        low, high = float(bounds[0]), float(bounds[1])
+        values = ([finite_number(v) for v in bounds]
+                  if isinstance(bounds, list) and len(bounds) == 2 else [None])
+        if None in values:
+            toml.fail(name, f"{name}: bounds = {show(bounds)} must be [low, high], two finite "
+                      "numbers")
+        low, high = values
         if not low < high:
             toml.fail(name, f"{name}: bounds [{low:g}, {high:g}] must have low < high")
         if name == "nu" and low <= 0.0:
@@ -105,15 +110,16 @@ def load_campaign(path) -> Campaign:
         if not low < initial < high:
             toml.fail(name, f"{name}: initial = {initial:g} {UNITS[name]} is not strictly "
                       f"inside its bounds [{low:g}, {high:g}]")
-        if name in fixed:
-            toml.fail(name, f"{name} is both free ([parameters]) and fixed ([fixed])")
+        if name in fixed:  # reported at the [fixed] line
+            toml.fail(name, f"{name} is both free ([parameters]) and fixed ([fixed])",
+                      (toml.line_of("fixed") or 1) - 1)
         free.append(FreeParameter(name, initial, low, high))
 
-    optimizer = doc.get("optimizer", {})
+    optimizer = toml.table(doc, "optimizer", "the campaign file")
     toml.check_keys(optimizer, ("steps", "tolerance"), "[optimizer]")
     steps = optimizer.get("steps", 100)
     if isinstance(steps, bool) or not isinstance(steps, int) or not 0 <= steps <= 100_000:
-        toml.fail("steps", f"steps = {steps!r} must be an integer in [0, 100000]")
+        toml.fail("steps", f"steps = {show(steps)} must be an integer in [0, 100000]")
     tolerance = toml.number(optimizer, "tolerance", "[optimizer]", 0.0, 1.0, required=False,
                             default=1e-9, low_open=True)
 
@@ -133,14 +139,15 @@ def _check_friction(toml, c):
         if low <= steepest:
             toml.fail("delta_deg", f"delta_deg: lower bound {low:g} deg is at or below the data "
                       f"set's steepest slope {steepest:g} deg; a static layer needs delta > theta "
-                      "(eq. 11)")
+                      f"(eq. 11): valid range ({steepest:g}, 90) deg")
         delta_high = free["delta_deg"].high
     else:
         delta = float(c.fixed.get("delta_deg", c.dataset.scene.get("delta_deg",
                                                                     DEFAULT_DELTA_DEG)))
         if delta <= steepest:
             toml.fail("delta_deg", f"delta_deg = {delta:g} deg is at or below the data set's "
-                      f"steepest slope {steepest:g} deg (eq. 11)")
+                      f"steepest slope {steepest:g} deg (eq. 11): valid range ({steepest:g}, 90) "
+                      "deg")
         delta_high = delta
     if c.rheology == "mu-i":
         if "mu2_deg" in free:

@@ -9,16 +9,18 @@ from __future__ import annotations
 import dataclasses
 import math
 import pathlib
+import re
 
 import numpy as np
 
-from jaxflow.calibrate.tomlcheck import Located
+from jaxflow.calibrate.tomlcheck import SHOWN, Located, read_text, show, show_path
 
 SCENE_KEYS = ("h", "b0", "initial_profile", "alpha1", "alpha2", "beta", "alpha3", "g",
               "delta_deg", "nu", "mu2_deg", "I0", "d", "phi")
 PROFILES = ("linear", "exponential", "bagnold")
 MAX_TIME = 1000.0  # s: anything later is taken for a unit error
 MAX_SPEED = 50.0  # m/s: likewise
+DEFAULT_H, DEFAULT_B0 = 0.02, 0.005  # m: the scene defaults of calibrate.model.DEFAULTS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,51 +83,90 @@ def read_two_columns(path, header, ranges):
     Blank lines and lines starting with # are skipped. Each value must be finite and in range.
     """
     path = pathlib.Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: file not found")
+    name_ = show_path(path)
     rows, seen_header = [], False
-    for number, raw in enumerate(path.read_text().splitlines(), start=1):
+    # universal newlines, as open() reads text: a line break in any editor is one here too
+    for number, raw in enumerate(re.split(r"\r\n|\r|\n", read_text(path)), start=1):
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
         cells = [c.strip() for c in line.split(",")]
         if not seen_header:
             if [c.lower() for c in cells] != [name.lower() for name in header]:
-                raise ValueError(f"{path}:{number}: header must be '{','.join(header)}', found "
-                                 f"'{line}' (add a header line to a digitiser export)")
+                raise ValueError(f"{name_}:{number}: header must be '{','.join(header)}', found "
+                                 f"{show(line)} (add a header line to a digitiser export)")
             seen_header = True
             continue
         if len(cells) != 2:
-            raise ValueError(f"{path}:{number}: expected 2 values, found {len(cells)}")
+            raise ValueError(f"{name_}:{number}: expected 2 values, found {len(cells)}")
         values = []
         for name, cell, (lo, hi) in zip(header, cells, ranges, strict=True):
             try:
                 v = float(cell)
             except ValueError:
-                raise ValueError(f"{path}:{number}: {name} = {cell!r} is not a number") from None
+                raise ValueError(f"{name_}:{number}: {name} = {show(cell)} is not a "
+                                 "number") from None
             if not math.isfinite(v):
-                raise ValueError(f"{path}:{number}: {name} = {cell} is not finite")
+                raise ValueError(f"{name_}:{number}: {name} = {_cut(cell)} is not finite; "
+                                 f"valid range [{lo:g}, {hi:g}]")
             if not lo <= v <= hi:
-                raise ValueError(f"{path}:{number}: {name} = {v:g} is outside [{lo:g}, {hi:g}] "
+                raise ValueError(f"{name_}:{number}: {name} = {v:g} is outside [{lo:g}, {hi:g}] "
                                  "(check the units: s, m, m/s)")
             values.append(v)
         if rows and values[0] <= rows[-1][0]:
-            raise ValueError(f"{path}:{number}: {header[0]} = {values[0]:g} does not increase "
+            raise ValueError(f"{name_}:{number}: {header[0]} = {values[0]:g} does not increase "
                              f"(previous {rows[-1][0]:g})")
         rows.append(values)
     if not seen_header:
-        raise ValueError(f"{path}: empty file, header '{','.join(header)}' expected")
+        raise ValueError(f"{name_}: empty file, header '{','.join(header)}' expected")
     if not rows:
-        raise ValueError(f"{path}: no data rows after the header")
+        raise ValueError(f"{name_}: no data rows after the header")
     data = np.asarray(rows, dtype=float)
     return data[:, 0], data[:, 1]
+
+
+def _cut(text, limit=SHOWN):
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def check_scene(toml, scene, context, base=None):
+    """Validate scene inputs (any of SCENE_KEYS) in ``scene``; return h [m].
+
+    ``base``: the scene inputs that ``scene`` overrides (a data set's [scene] under a campaign's
+    [fixed]). Ranges follow jaxflow.scene.validate, so a loaded data set or campaign never fails
+    later on a scene input.
+    """
+    base = base or {}
+    toml.check_keys(scene, SCENE_KEYS, context)
+    h = toml.number(scene, "h", context, 0.0, 10.0, required=False,
+                    default=base.get("h", DEFAULT_H), low_open=True)
+    if "b0" in scene:
+        toml.number(scene, "b0", context, 0.0, h, high_open=True)
+    elif not base.get("b0", DEFAULT_B0) < h:
+        b0 = base.get("b0", DEFAULT_B0)
+        toml.fail("h", f"h = {h:g} m in {context} leaves no room for the initial static layer "
+                  f"b0 = {b0:g} m ({'the data set' if 'b0' in base else 'default'}); valid range "
+                  f"({b0:g}, 10] m, or set b0")
+    if "initial_profile" in scene and (not isinstance(scene["initial_profile"], str)
+                                       or scene["initial_profile"] not in PROFILES):
+        toml.fail("initial_profile", f"initial_profile = {show(scene['initial_profile'])} is "
+                  f"not one of {', '.join(PROFILES)}")
+    for key in ("alpha1", "alpha2", "beta", "alpha3", "g", "nu", "I0", "d"):
+        if key in scene:
+            toml.number(scene, key, context, 0.0, math.inf, low_open=key != "nu")
+    if "phi" in scene:
+        toml.number(scene, "phi", context, 0.0, 1.0, low_open=True)  # a volume fraction
+    for key in ("delta_deg", "mu2_deg"):
+        if key in scene:
+            toml.number(scene, key, context, 0.0, 90.0, low_open=True, high_open=True)
+    return h
 
 
 def load_dataset(folder) -> Dataset:
     """Read and validate a data set folder; raise ValueError naming the file and line."""
     folder = pathlib.Path(folder)
     if not folder.is_dir():
-        raise ValueError(f"{folder}: data set folder not found")
+        raise ValueError(f"{show_path(folder)}: data set folder not found")
     toml = Located(folder / "manifest.toml")
     doc = toml.data
     toml.check_keys(doc, ("dataset", "scene", "interface", "velocity", "stopping_time", "fact"),
@@ -137,51 +178,46 @@ def load_dataset(folder) -> Dataset:
                     "[dataset]")
     for key in ("name", "source"):
         if not isinstance(head.get(key), str) or not head[key].strip():
-            toml.fail("dataset", f"[dataset] needs a non-empty '{key}' string")
+            toml.fail(key if key in head else "dataset",
+                      f"[dataset] needs a non-empty '{key}' string")
     if not isinstance(head.get("synthetic"), bool):
-        toml.fail("dataset", "[dataset] needs 'synthetic = true' or 'synthetic = false'")
+        toml.fail("synthetic" if "synthetic" in head else "dataset",
+                  "[dataset] needs 'synthetic = true' or 'synthetic = false'")
 
-    scene = dict(doc.get("scene", {}))
-    toml.check_keys(scene, SCENE_KEYS, "[scene]")
-    h = toml.number(scene, "h", "[scene]", 0.0, 10.0, required=False, default=0.02,
-                    low_open=True)
-    if "b0" in scene:
-        toml.number(scene, "b0", "[scene]", 0.0, h)
-    if "initial_profile" in scene and scene["initial_profile"] not in PROFILES:
-        toml.fail("initial_profile", f"initial_profile = {scene['initial_profile']!r} is not "
-                  f"one of {', '.join(PROFILES)}")
-    for key in ("alpha1", "alpha2", "beta", "alpha3", "g", "nu", "I0", "d", "phi"):
-        if key in scene:
-            toml.number(scene, key, "[scene]", 0.0, math.inf, low_open=key != "nu")
-    for key in ("delta_deg", "mu2_deg"):
-        if key in scene:
-            toml.number(scene, key, "[scene]", 0.0, 90.0, low_open=True)
+    scene = dict(toml.table(doc, "scene", "manifest.toml"))
+    h = check_scene(toml, scene, "[scene]")
 
     def entries(kind):
         items = doc.get(kind, [])
         if not isinstance(items, list):
             toml.fail(kind, f"'{kind}' must be an array of tables [[{kind}]]")
+        for k, item in enumerate(items):
+            if not isinstance(item, dict):
+                toml.fail(kind, f"'{kind}' entry {k + 1} must be a table [[{kind}]], found "
+                          f"{show(item)}")
         return items
 
     interface, velocity, stops = [], [], []
     for k, item in enumerate(entries("interface")):
         at = _nth_table_line(toml, "interface", k)
         toml.check_keys(item, ("theta_deg", "file", "sigma", "threshold"), "[[interface]]", at)
-        theta = toml.number(item, "theta_deg", "[[interface]]", 0.0, 90.0, low_open=True, after=at)
+        theta = toml.number(item, "theta_deg", "[[interface]]", 0.0, 90.0, low_open=True,
+                            high_open=True, after=at)
         sigma = toml.number(item, "sigma", "[[interface]]", 0.0, h, low_open=True, after=at)
         threshold = toml.number(item, "threshold", "[[interface]]", 0.0, MAX_SPEED,
                                 required=False, low_open=True, after=at)
-        t, b = read_two_columns(folder / _file(toml, item, "interface", at), ("t", "b"),
+        t, b = read_two_columns(_file(toml, folder, item, "interface", at), ("t", "b"),
                                 ((0.0, MAX_TIME), (0.0, h)))
         interface.append(InterfaceObservation(theta, t, b, sigma, threshold, item["file"]))
     for k, item in enumerate(entries("velocity")):
         at = _nth_table_line(toml, "velocity", k)
         toml.check_keys(item, ("theta_deg", "time", "file", "sigma"), "[[velocity]]", at)
-        theta = toml.number(item, "theta_deg", "[[velocity]]", 0.0, 90.0, low_open=True, after=at)
+        theta = toml.number(item, "theta_deg", "[[velocity]]", 0.0, 90.0, low_open=True,
+                            high_open=True, after=at)
         time = toml.number(item, "time", "[[velocity]]", 0.0, MAX_TIME, after=at)
         sigma = toml.number(item, "sigma", "[[velocity]]", 0.0, MAX_SPEED, low_open=True,
                             after=at)
-        Z, U = read_two_columns(folder / _file(toml, item, "velocity", at), ("Z", "U"),
+        Z, U = read_two_columns(_file(toml, folder, item, "velocity", at), ("Z", "U"),
                                 ((0.0, h), (-MAX_SPEED, MAX_SPEED)))
         velocity.append(VelocityObservation(theta, time, Z, U, sigma, item["file"]))
     for k, item in enumerate(entries("stopping_time")):
@@ -189,7 +225,7 @@ def load_dataset(folder) -> Dataset:
         toml.check_keys(item, ("theta_deg", "value", "sigma", "location"), "[[stopping_time]]",
                         at)
         theta = toml.number(item, "theta_deg", "[[stopping_time]]", 0.0, 90.0, low_open=True,
-                            after=at)
+                            high_open=True, after=at)
         value = toml.number(item, "value", "[[stopping_time]]", 0.0, MAX_TIME, low_open=True,
                             after=at)
         sigma = toml.number(item, "sigma", "[[stopping_time]]", 0.0, MAX_TIME, low_open=True,
@@ -209,12 +245,17 @@ def load_dataset(folder) -> Dataset:
 
 def _nth_table_line(toml, kind, k):
     """0-based index of the line holding the k-th [[kind]] header (errors are looked up after)."""
-    headers = [i for i, line in enumerate(toml.lines) if line.strip() == f"[[{kind}]]"]
+    header = re.compile(rf"^\s*\[\[\s*{kind}\s*\]\]\s*(#.*)?$")
+    headers = [i for i, line in enumerate(toml.lines) if header.match(line)]
     return headers[k] if k < len(headers) else 0
 
 
-def _file(toml, item, kind, at):
+def _file(toml, folder, item, kind, at):
+    """The CSV named by an entry; a missing one is reported at its 'file' line of the manifest."""
     name = item.get("file")
     if not isinstance(name, str) or not name:
         toml.fail(kind, f"[[{kind}]] needs a 'file' naming its CSV", at)
-    return name
+    path = folder / name
+    if not path.is_file():
+        toml.fail("file", f"file = {show(name)}: {show_path(path)}: file not found", at)
+    return path
