@@ -385,10 +385,9 @@ def test_static_layer_close_to_the_surface_is_finite(fraction, dtype):
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("fraction", [
     THIN_FRACTIONS[0],
-    pytest.param(THIN_FRACTIONS[1], marks=pytest.mark.xfail(strict=True, reason=(
-        "b0 = h - 1e-4 h: the 2 um flowing layer lies above every cell centre, so the sampled "
-        "initial U is 0 everywhere, the stop test (max U^n > 0 >= max V^n) never fires and "
-        "t_stop = inf ('never stopped') for a layer that is at rest from t = 0"))),
+    # b0 = h - 1e-4 h: the 2 um flowing layer lies above every cell centre, so the sampled
+    # initial U is 0 everywhere: the discrete layer is at rest from t = 0 (t_stop = 0).
+    THIN_FRACTIONS[1],
 ])
 def test_static_layer_close_to_the_surface_stops(fraction, dtype):
     # Maximum principle: the layer is at rest by t0 = U0(h)/S (1.8e-4 s for 1e-4 h); the
@@ -551,9 +550,6 @@ def test_float32_against_float64_default_scene(record_property):
     assert dg <= F32_GRAD_REL
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "schemes/exact.py does not cast the scene to plan.dtype: with float64 leaves (what vmap/grad "
-    "over a float64 parameter gives) U and b come back float64, and t_stop is always float64"))
 def test_float32_is_honoured_by_the_analytic_scheme():
     # dtype= is a setting of every scheme (timegrid.Plan): the outputs are float32 arrays, also
     # when the scene's leaves are float64 arrays, as under jax.vmap or jax.grad with respect to a

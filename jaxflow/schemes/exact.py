@@ -16,6 +16,7 @@ from jaxflow.solution import Solution
 def solve(scene, plan):
     """Exact solution; differentiable with respect to every scene leaf. Cost O(R + K nz)."""
     dtype = jnp.dtype(plan.dtype)
+    scene = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), scene)
     t = jnp.arange(plan.n_records + 1, dtype=dtype) * (plan.dt * plan.record_every)
     Z = cell_centres(scene.h, plan.nz, dtype)
     ts = jnp.asarray(plan.snapshot_times, dtype=dtype)

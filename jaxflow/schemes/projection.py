@@ -19,7 +19,8 @@ at the bed) and U_{nz+1} = U_nz (free surface, the top flux vanishes), a step is
 Both are written as a map U^n -> V^n with U^{n+1} = max(V^n, 0): V is U^{n+1/2} for the explicit
 step and, for the implicit one, U^{n+1} where it is positive and min(f, 0) elsewhere, so that in
 both cases max_j V^n <= 0 exactly when the layer is at rest after the step. The stop is the first
-step with max U^n > 0 >= max V^n, located inside the step by linear interpolation.
+step with max U^n > 0 >= max V^n, located inside the step by linear interpolation (t_stop = 0
+when no cell centre lies in the initial flowing layer, which is then thinner than half a cell).
 
 The interface is reconstructed from U on the parabola of eq. (32), C0 = S/nu (continuous form by
 default, :func:`jaxflow.observables.interface_position`, with C0 capped where the parabola is
@@ -203,7 +204,9 @@ def solve(scene, plan):
         return jax.lax.cond(jnp.isfinite(carry[2]), skip_block, run_block, carry, slots)
 
     U0 = scene.initial_velocity(Z)
-    carry = (U0, jnp.max(U0), jnp.full((), jnp.inf, dtype), scene.b0,
+    # A flowing layer thinner than half a cell leaves every sampled U^0 at 0: at rest from t = 0.
+    at_rest = (jnp.max(U0) <= 0.0) & (S > 0.0)
+    carry = (U0, jnp.max(U0), jnp.where(at_rest, 0.0, jnp.inf).astype(dtype), scene.b0,
              jnp.zeros((n_rows, nz), dtype), jnp.zeros((), dtype))
     xs = jnp.asarray(slot_of_step.reshape(n_blocks, K))
     (U_end, _, t_stop, _, buf, _), b = jax.lax.scan(block, carry, xs)
