@@ -20,7 +20,6 @@ import json
 import pathlib
 import platform
 import sys
-import time
 
 import jax
 import numpy as np

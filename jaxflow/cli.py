@@ -31,7 +31,18 @@ class _Parser(argparse.ArgumentParser):
         self._negative_number_matcher = _NUMBER
 
     def error(self, message):  # one line, exit code 2, no usage dump
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(2, f"{self.prog}: error: {one_line(message)}\n")
+
+
+def one_line(message):
+    """A message on one line: newlines (e.g. inside a file name) are shown escaped."""
+    return str(message).replace("\r", "\\r").replace("\n", "\\n")
+
+
+def _check_output_path(path):
+    """Refuse an output path that is or names a folder (before any work is done)."""
+    if path and (os.path.isdir(path) or path.endswith(("/", os.sep))):
+        raise ValueError(f"output path {path!r} is a folder; give a file name")
 
 
 def _times(text):
@@ -147,8 +158,7 @@ def run_simulate(args, log):
     from jaxflow.plotting import plot_solution
 
     for path in (args.json, args.plot):
-        if path and os.path.isdir(path):
-            raise ValueError(f"output path {path!r} is a folder")
+        _check_output_path(path)
     scene = scene_from_args(args)
     plan = jf.plan(scene, scheme=args.scheme, preset=args.preset, nz=args.nz, t_end=args.t_end,
                    snapshots=args.snapshots, courant=args.courant, record_every=args.record_every,
@@ -201,8 +211,7 @@ def run_calibrate(args, log):
     json_path = args.json or os.path.join("results", f"{stem}.json")
     plot_path = args.plot or os.path.splitext(json_path)[0] + ".png"
     for path in (json_path, plot_path):
-        if os.path.isdir(path):
-            raise ValueError(f"output path {path!r} is a folder")
+        _check_output_path(path)
     record = calibrate(campaign, json_path=json_path, resume=args.resume, log=log)
     tmp = _atomic_write(plot_path, lambda tmp: plot_fit(Misfit(campaign), record, tmp))
     os.replace(tmp, plot_path)
@@ -222,8 +231,12 @@ def run_figures(args, log):
     out = os.path.abspath(args.out)
     if os.path.exists(out) and not os.path.isdir(out):
         raise ValueError(f"--out = {args.out!r} exists and is not a folder")
+    try:
+        os.makedirs(os.path.dirname(out), exist_ok=True)
+        stage = tempfile.mkdtemp(prefix=".jaxflow-figures-", dir=os.path.dirname(out))
+    except OSError as err:
+        raise ValueError(f"--out = {args.out!r}: cannot create it ({err.strerror})") from None
     start = time.perf_counter()
-    stage = tempfile.mkdtemp(prefix=".jaxflow-figures-", dir=os.path.dirname(out))
     try:
         results = make_all(stage, log)
         for record in results.values():
@@ -246,8 +259,7 @@ def run_figures(args, log):
 def run_bench(args, log):
     from jaxflow import bench
 
-    if args.json and os.path.isdir(args.json):
-        raise ValueError(f"output path {args.json!r} is a folder")
+    _check_output_path(args.json)
     record = bench.run(quick=args.quick, log=log)
     f, g = record["forward"], record["gradient"]
     c = (f"C {f['c_ms']:.1f} ms, JAX/C = {f['ratio_vs_c']:.2f}" if f["c_ms"] is not None
@@ -278,7 +290,7 @@ def main(argv=None):
             return run_bench(args, log)
         return run_simulate(args, log)
     except ValueError as err:
-        print(f"jaxflow {args.command}: error: {err}", file=sys.stderr)
+        print(f"jaxflow {args.command}: error: {one_line(err)}", file=sys.stderr)
         return 2
 
 

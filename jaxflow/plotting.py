@@ -31,7 +31,10 @@ def plot_solution(solution, path, title=None):
     ax_u.set_xlabel("U [m/s]")
     ax_u.set_ylabel("Z [m]")
     ax_u.set_ylim(0, float(Z[-1] + 0.5 * (Z[1] - Z[0])))
-    ax_u.legend(fontsize=8)
+    if len(solution.snapshot_times):
+        ax_u.legend(fontsize=8)
+    else:
+        ax_u.text(0.5, 0.5, "no U(Z) profiles requested", ha="center", transform=ax_u.transAxes)
     if title:
         fig.suptitle(title, fontsize=10)
     fig.savefig(path, dpi=120, format="png")

@@ -198,6 +198,13 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
         # The CFL-limited end of the run moves b by at most a fraction dY of h - b per step: about
         # nY ln(nY) / courant steps; twice that, plus the steps of dt_max, is the budget.
         spare = math.ceil(2.0 * nz * math.log(nz) / courant) + 10_000
+        budget = t_end / dt_max + spare
+        if budget > MAX_STEPS:
+            raise ValueError(
+                f"dt_max = {dt_max:g} s with t_end = {t_end:g} s allows {budget:.3g} steps of the "
+                f"moving-interface scheme; at most {MAX_STEPS} are allowed: valid range dt_max >= "
+                f"{t_end / (MAX_STEPS - spare):.3g} s" if MAX_STEPS > spare else
+                f"nz = {nz} needs a step budget above {MAX_STEPS}: use fewer cells")
         return Plan(
             scheme=chosen, reason=reason, nz=nz, n_steps=math.ceil(t_end / dt_max) + spare,
             dt=dt_max, record_every=1, snapshot_times=checked(snapshots, t_end), dtype=dtype,
@@ -211,12 +218,15 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
         n_steps = max(math.ceil(t_end / dt_cfl), MIN_STEPS)
     else:
         n_steps = ANALYTIC_RECORDS
-    if n_steps > MAX_STEPS:
+    block = block_size(nz, record_every) if chosen == "projection" else record_every
+    if block * math.ceil(n_steps / block) > MAX_STEPS:
+        if block > MAX_STEPS // 2:
+            raise ValueError(f"record_every = {record_every} is larger than the run allows; valid "
+                             f"range 1 <= record_every <= {MAX_STEPS // 2}")
         raise ValueError(
             f"nu_max = {nu_max:g} m^2/s with nz = {nz} needs {n_steps} time steps of "
             f"{dt_cfl:.3g} s (CFL condition, eq. 30) to reach t_end = {t_end:g} s; at most "
             f"{MAX_STEPS} are allowed: use fewer cells or a shorter t_end")
-    block = block_size(nz, record_every) if chosen == "projection" else record_every
     n_steps = block * math.ceil(n_steps / block)
     dt = t_end / n_steps
     if extra_steps:  # the stopping bound is reached inside the run, not on its last step

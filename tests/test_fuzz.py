@@ -369,35 +369,6 @@ def check_outcome(argv, code, stderr, folder, inputs):
                 assert written.startswith(b"\x89PNG"), path
 
 
-def known_bug(argv, folder):
-    """The name of a bug outside the loaders that ``argv`` triggers, or None.
-
-    Each has a reproducer below, marked xfail(strict=True); the fuzzers skip its inputs so that
-    they go on looking for other bugs. Once a bug is fixed its reproducer passes, fails as XPASS,
-    and the entry here is to be removed with the xfail mark.
-    """
-    try:
-        with contextlib.redirect_stderr(io.StringIO()):
-            args, extras = build_parser().parse_known_args(argv)
-    except SystemExit:
-        return None
-    if any("\n" in word for word in extras):
-        return "unrecognized-newline"
-    outputs = [getattr(args, name, None) for name in ("json", "plot")]
-    if any(p and p.endswith("/") and not os.path.isdir(os.path.join(folder, p))
-           for p in outputs):
-        return "trailing-slash"
-    if args.command == "simulate" and args.plot and args.snapshots == ():
-        return "empty-snapshots-plot"
-    if args.command == "figures":
-        parent = os.path.dirname(os.path.abspath(os.path.join(folder, args.out)))
-        if not os.path.isdir(parent):
-            return "figures-missing-parent"
-    if args.command == "calibrate" and args.resume and "\n" in (args.json or ""):
-        return "resume-newline"
-    return None
-
-
 def prepare(folder):
     (pathlib.Path(folder) / "file").write_text("an existing file\n")
     return files_under(folder)
@@ -420,7 +391,6 @@ def test_simulate_command_line(argv):
         mp.setattr(jaxflow, "plan", guarded)  # as cli.run_simulate calls it, jf.plan
         mp.setattr(timegrid, "plan", guarded)
         inputs = prepare(tmp)
-        assume(known_bug(argv, tmp) is None)
         code, stderr = run_cli(argv, tmp)
         check_outcome(argv, code, stderr, tmp, inputs)
 
@@ -439,7 +409,6 @@ def test_figures_command_line(argv):
     with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as mp:
         mp.setattr(figures, "ALL", {"stub": stub_figure})
         inputs = prepare(tmp)
-        assume(known_bug(argv, tmp) is None)
         code, stderr = run_cli(argv, tmp)
         check_outcome(argv, code, stderr, tmp, inputs)
         if code == 0:
@@ -489,42 +458,29 @@ def test_calibrate_command_line(argv):
         (folder / "tiny.toml").write_text(TINY_CAMPAIGN)
         (folder / "bad.toml").write_text(TINY_CAMPAIGN.replace("nz = 4", "nz = 3"))
         inputs = prepare(tmp)
-        assume(known_bug(argv, tmp) is None)
         code, stderr = run_cli(argv, tmp)
         check_outcome(argv, code, stderr, tmp, inputs)
 
 
-# ---- bugs the fuzzers found outside the loaders: minimal reproducers ---------------------------
-# Not fixed here (jaxflow/cli.py, jaxflow/timegrid.py and jaxflow/calibrate/fit.py belong to
-# other work); each is xfail(strict=True), so that fixing it turns the test into an XPASS failure
-# that asks for the mark and the matching known_bug() entry to be removed.
+# ---- bugs the fuzzers found outside the loaders (now fixed): minimal reproducers ---------------
 
 def run_quietly(argv, folder):
     code, stderr = run_cli(argv, folder)
     return code, stderr.strip().split("\n")
 
 
-@pytest.mark.xfail(strict=True, raises=FileNotFoundError, reason="cli.run_figures stages in "
-                   "the parent of --out with tempfile.mkdtemp, which fails with a traceback when "
-                   "that parent does not exist (or is a file: NotADirectoryError)")
 def test_figures_into_a_new_nested_folder(tmp_path, monkeypatch):
     monkeypatch.setattr(figures, "ALL", {"stub": stub_figure})
     code, _ = run_quietly(["figures", "--out", "new/figs", "--quiet"], tmp_path)
     assert code == 0 and (tmp_path / "new" / "figs" / "figures.json").exists()
 
 
-@pytest.mark.xfail(strict=True, raises=NotADirectoryError, reason="cli.run_simulate: --json "
-                   "'sub/' (a folder that does not exist yet) reaches os.replace(tmp, 'sub/'), "
-                   "a traceback instead of exit 2")
 def test_simulate_json_path_with_a_trailing_slash(tmp_path):
     code, err = run_quietly(["simulate", "--nz", "4", "--t-end", "0.001", "--json", "sub/",
                              "--quiet"], tmp_path)
     assert code == 2 and len(err) == 1
 
 
-@pytest.mark.xfail(strict=True, raises=UserWarning, reason="cli/plotting: --snapshots '' is "
-                   "accepted (no profile) and --plot then calls legend() on an empty axis: "
-                   "matplotlib warns 'No artists with labels found to put in legend'")
 @pytest.mark.filterwarnings("error")
 def test_simulate_plot_without_snapshots(tmp_path):
     code, _ = run_quietly(["simulate", "--nz", "4", "--t-end", "0.001", "--snapshots", "",
@@ -532,19 +488,12 @@ def test_simulate_plot_without_snapshots(tmp_path):
     assert code in (0, 2)
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError, reason="timegrid.plan: the step budget "
-                   "of the moving-interface scheme, t_end / dt_max + ..., has no upper limit: "
-                   "--dt-max 1e-300 overflows the jitted loop's integer (and at 1e-12, 1e9 "
-                   "steps for 1 ms: int32 overflow without x64, hours of CPU with it)")
 def test_moving_interface_with_a_tiny_dt_max(tmp_path):
     code, err = run_quietly(["simulate", "--scheme", "moving-interface", "--dt-max", "1e-300",
                              "--nz", "4", "--t-end", "0.001", "--quiet"], tmp_path)
     assert code == 2 and len(err) == 1
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="timegrid.plan checks MAX_STEPS before rounding n_steps up to a "
-                   "multiple of record_every: --record-every 1e9 plans 1e9 steps")
 def test_record_every_cannot_exceed_the_step_limit():
     scene = jaxflow.Scene.from_degrees(22.0, 26.0, rheology=jaxflow.ConstantViscosity(5e-5))
     try:
@@ -554,17 +503,11 @@ def test_record_every_cannot_exceed_the_step_limit():
     assert plan.n_steps <= timegrid.MAX_STEPS, plan.n_steps
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="cli._Parser.error prints argparse's message as is: "
-                   "'unrecognized arguments: a<newline>b' takes two lines")
 def test_an_unrecognized_argument_with_a_newline(tmp_path):
     code, err = run_quietly(["simulate", "--quiet", "a\nb"], tmp_path)
     assert code == 2 and len(err) == 1, err
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="calibrate.fit: '--resume: no checkpoint {path}' puts the --json path "
-                   "in the message unescaped; a newline in it makes two lines")
 def test_resume_message_with_a_newline_in_the_path(tmp_path):
     (tmp_path / "tiny").mkdir()
     (tmp_path / "tiny" / "manifest.toml").write_text(TINY_SET)

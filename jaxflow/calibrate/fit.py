@@ -108,7 +108,7 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
     x, state, done, history = x0, opt.init(x0), 0, []
     if resume:
         if checkpoint is None or not checkpoint.exists():
-            raise ValueError(f"--resume: no checkpoint {checkpoint} to resume from")
+            raise ValueError(f"--resume: no checkpoint {str(checkpoint)!r} to resume from")
         x, state, done, history = _load_checkpoint(checkpoint, state, names)
         log(f"jaxflow calibrate: resumed at step {done}, misfit {history[-1]['misfit']:.6g}")
 

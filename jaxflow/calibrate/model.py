@@ -22,8 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxflow as jf
-from jaxflow.observables import threshold_height
 from jaxflow import timegrid
+from jaxflow.observables import threshold_height
 from jaxflow.timegrid import MAX_TIME
 
 DEFAULTS = {"h": 0.02, "b0": 0.005, "initial_profile": "linear", "alpha1": 70.0, "alpha2": 0.1,
