@@ -358,3 +358,30 @@ def test_a_parameter_as_a_dotted_table_loads(tmp_path):
     text = text.replace("nu = { initial = 3e-5, bounds = [1e-5, 1e-4] }\n", "")
     path.write_text(text + "\n[parameters.nu]\ninitial = 3e-5\nbounds = [1e-5, 1e-4]\n")
     assert load_campaign(path).free[1].initial == 3e-5
+
+
+def test_campaign_presets_and_stepping(tmp_path):
+    # A preset sets nz, courant and stepping; explicit keys override it; implicit steps are
+    # refused for mu(I), and an explicit courant above 1 is refused (CFL condition, eq. 30).
+    from jaxflow.timegrid import PRESETS
+    base = (pathlib.Path(__file__).parents[1] / "calibration" / "quickstart.toml").read_text()
+    data = pathlib.Path(__file__).parents[1] / "data" / "synthetic" / "constant_nu"
+
+    def load(extra, remove_nz=True):
+        text = base.replace('dataset = "../data/synthetic/constant_nu"', f'dataset = "{data}"')
+        if remove_nz:
+            text = text.replace("nz = 40\n", "")
+        text = text.replace("[campaign]\n", "[campaign]\n" + extra)
+        path = tmp_path / "c.toml"
+        path.write_text(text)
+        return load_campaign(path)
+
+    fast = load('preset = "fast"\n')
+    assert (fast.nz, fast.courant, fast.stepping) == tuple(
+        PRESETS["fast"][k] for k in ("nz", "courant", "stepping"))
+    assert load('preset = "fine"\n', remove_nz=False).nz == 40
+    assert load('stepping = "implicit"\ncourant = 20.0\n').courant == 20.0
+    with pytest.raises(ValueError, match=r"c\.toml:\d+: .*preset = 'fastest' is not one of"):
+        load('preset = "fastest"\n')
+    with pytest.raises(ValueError, match="courant"):
+        load("courant = 2.0\n")

@@ -8,6 +8,7 @@ import pathlib
 
 from jaxflow.calibrate.data import check_scene, load_dataset
 from jaxflow.calibrate.tomlcheck import Located, finite_number, show
+from jaxflow.timegrid import MAX_IMPLICIT_COURANT, PRESETS
 
 FREE = {"constant": ("nu", "delta_deg"), "mu-i": ("delta_deg", "mu2_deg")}
 UNITS = {"nu": "m^2/s", "delta_deg": "deg", "mu2_deg": "deg"}
@@ -39,6 +40,7 @@ class Campaign:
     fixed: dict
     steps: int
     tolerance: float
+    stepping: str = "explicit"
 
     @property
     def names(self):
@@ -53,8 +55,8 @@ def load_campaign(path) -> Campaign:
     head = doc.get("campaign")
     if not isinstance(head, dict):
         toml.fail("campaign", "the campaign file needs a [campaign] table")
-    toml.check_keys(head, ("dataset", "rheology", "scheme", "nz", "courant", "description"),
-                    "[campaign]")
+    toml.check_keys(head, ("dataset", "rheology", "scheme", "preset", "nz", "courant", "stepping",
+                           "description"), "[campaign]")
     if not isinstance(head.get("dataset"), str):
         toml.fail("campaign", "[campaign] needs 'dataset', the data set folder (relative to "
                   "this file)")
@@ -74,11 +76,20 @@ def load_campaign(path) -> Campaign:
     if scheme != "projection":
         toml.fail("scheme", f"scheme = {show(scheme)}: calibration needs gradients, which only "
                   "the projection scheme gives (the moving-interface scheme is a reference)")
-    nz = head.get("nz", 200)
+    preset = head.get("preset", "default")
+    if not isinstance(preset, str) or preset not in PRESETS:
+        toml.fail("preset", f"preset = {show(preset)} is not one of: {', '.join(PRESETS)}")
+    stepping = head.get("stepping", PRESETS[preset]["stepping"])
+    if stepping not in ("explicit", "implicit"):
+        toml.fail("stepping", f"stepping = {show(stepping)} is not one of: explicit, implicit")
+    if stepping == "implicit" and rheology != "constant":
+        toml.fail("stepping", "stepping = 'implicit' supports rheology 'constant' only")
+    nz = head.get("nz", PRESETS[preset]["nz"])
     if isinstance(nz, bool) or not isinstance(nz, int) or not 4 <= nz <= 100_000:
         toml.fail("nz", f"nz = {show(nz)} must be an integer in [4, 100000]")
-    courant = toml.number(head, "courant", "[campaign]", 0.0, 1.0, required=False, default=0.9,
-                          low_open=True)
+    courant = toml.number(head, "courant", "[campaign]", 0.0,
+                          1.0 if stepping == "explicit" else MAX_IMPLICIT_COURANT,
+                          required=False, default=PRESETS[preset]["courant"], low_open=True)
 
     params = toml.table(doc, "parameters", "the campaign file")
     if not params:
@@ -125,7 +136,7 @@ def load_campaign(path) -> Campaign:
 
     campaign = Campaign(path=str(path), dataset=dataset, rheology=rheology, scheme=scheme,
                         nz=nz, courant=courant, free=tuple(free), fixed=fixed, steps=steps,
-                        tolerance=tolerance)
+                        tolerance=tolerance, stepping=stepping)
     _check_friction(toml, campaign)
     return campaign
 

@@ -98,7 +98,7 @@ class Misfit:
         # the profiles do not depend on it)
         every = 1 if any(not o.threshold for o in interface) else timegrid.BLOCK_STEPS
         plan = jf.plan(planning, nz=c.nz, t_end=t_end, snapshots=tuple(snap_times),
-                       courant=c.courant, record_every=every)
+                       courant=c.courant, record_every=every, stepping=c.stepping)
         if not self.economical:  # the same steps, continued to the stopping bound, all recorded
             bound = float(jf.analytic.stopping_time(planning))
             bound = 1.01 * bound if math.isfinite(bound) else MAX_TIME
@@ -165,7 +165,8 @@ class Misfit:
     def simulate(self, theta, values, snapshots=None):
         """A forward run at one slope for plotting (its own plan, to the layer's stop)."""
         scene = self.scene(theta, [float(v) for v in values])
-        return jf.simulate(scene, nz=self.campaign.nz, snapshots=snapshots)
+        return jf.simulate(scene, nz=self.campaign.nz, snapshots=snapshots,
+                           courant=self.campaign.courant, stepping=self.campaign.stepping)
 
 
 def _forward_mode_gradient(f):
