@@ -47,12 +47,13 @@ def test_obstacle_solve_is_exact(r):
     nz, dz, dt = 60, 1e-3, 1.0
     scene = jf.Scene.from_degrees(22.0, 26.0, h=nz * dz, rheology=jf.ConstantViscosity(
         r * dz**2 / dt))
-    step = implicit_step(scene, jnp.asarray(dz), dt, nz, jnp.float64)
+    prepare, step = implicit_step(nz, dt)
+    aux = prepare(scene.replace(h=jnp.asarray(scene.h)))
     S = float(scene.source_term)
     M = obstacle_matrix(r, nz)
     for _ in range(5):
         U = np.cumsum(np.where(np.arange(nz) < rng.integers(0, nz), 0.0, rng.random(nz)))
-        V = np.asarray(step(jnp.asarray(U), None))
+        V = np.asarray(step(jnp.asarray(U), scene, aux))
         ours = np.maximum(V, 0.0)
         ref = primal_dual_active_set(M, U - dt * S)
         assert np.max(np.abs(ours - ref)) <= 1e-10 * max(U.max(), 1.0)

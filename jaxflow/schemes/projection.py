@@ -80,13 +80,22 @@ def snapshot_slots(plan):
     return slot_of_step, (rows_lo, rows_hi), w, scratch + 1, final_row
 
 
-def explicit_step(scene, dz, dt):
-    """U^n -> U^{n+1/2} of eq. (29)/(43), for any rheology (``depth``: h - Z at the faces)."""
-    def step(U, depth):
+def explicit_step(nz, dt):
+    """(prepare, step): U^n -> U^{n+1/2} of eq. (29)/(43), for any rheology.
+
+    prepare(scene) gives the quantities a step needs besides U (dZ, and the depth h - Z of the
+    faces); step(U, scene, aux) is one step.
+    """
+    def prepare(scene):
+        dz = scene.h / nz
+        return dz, scene.h - jnp.arange(nz + 1, dtype=dz.dtype) * dz
+
+    def step(U, scene, aux):
+        dz, depth = aux
         ghost = jnp.concatenate([-U[:1], U, U[-1:]])
         phi = scene.rheology.flux(jnp.diff(ghost) / dz, depth, scene)
         return U + dt * (jnp.diff(phi) / dz - scene.source_term)
-    return step
+    return prepare, step
 
 
 def _linear_recurrence(a, c, reverse):
@@ -130,17 +139,19 @@ def implicit_pivots(r, nz, dtype):
     return d, alpha
 
 
-def implicit_step(scene, dz, dt, nz, dtype):
-    """U^n -> V^n for the backward-Euler obstacle step of the module doc (constant viscosity)."""
-    r = scene.rheology.nu * dt / dz**2
-    d, alpha = implicit_pivots(r, nz, dtype)
+def implicit_step(nz, dt):
+    """(prepare, step) for the backward-Euler obstacle step of the module doc (constant nu)."""
+    def prepare(scene):
+        r = scene.rheology.nu * dt / (scene.h / nz) ** 2
+        return (r, *implicit_pivots(r, nz, r.dtype))
 
-    def step(U, depth):
+    def step(U, scene, aux):
+        r, d, alpha = aux
         f = U - dt * scene.source_term
         beta = _linear_recurrence(r / d, f / d, reverse=True)  # beta_j = (f_j + r beta_{j+1}) / d_j
         U_next = _projected_recurrence(alpha, beta)  # U_j = max(alpha_j U_{j-1} + beta_j, 0)
         return jnp.where(U_next > 0.0, U_next, jnp.minimum(f, 0.0))
-    return step
+    return prepare, step
 
 
 @functools.partial(jax.jit, static_argnames="plan")
@@ -152,15 +163,16 @@ def solve(scene, plan):
     h = scene.h
     dz = h / nz
     Z = cell_centres(h, nz, dtype)
-    depth = h - jnp.arange(nz + 1, dtype=dtype) * dz  # h - Z_{j+1/2}, faces j = 0..nz
     S = scene.source_term
     shear0 = scene.profile.interface_shear(scene.b0, h)
     rheology = scene.rheology
     interface = BATCHED_INTERFACES[plan.interface]
-    if plan.stepping == "implicit":
-        pre = implicit_step(scene, dz, dt, nz, dtype)
-    else:
-        pre = explicit_step(scene, dz, dt)
+    prepare, step = (implicit_step if plan.stepping == "implicit" else explicit_step)(nz, dt)
+    aux = prepare(scene)
+
+    def body(U, _):
+        V = step(U, scene, aux)
+        return jnp.maximum(V, 0.0), V
 
     def locate_interfaces(U, C0):
         """b of each row of U; b = 0 when S <= 0 (no static layer, eq. 11)."""
@@ -170,10 +182,6 @@ def solve(scene, plan):
     slot_of_step, (rows_lo, rows_hi), w, n_rows, final_row = snapshot_slots(plan)
     n_blocks = plan.n_steps // K
     step_in_block = jnp.arange(K, dtype=dtype)
-
-    def body(U, _):
-        V = pre(U, depth)
-        return jnp.maximum(V, 0.0), V
 
     @jax.checkpoint
     def run_block(carry, slots):
