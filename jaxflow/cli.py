@@ -71,8 +71,8 @@ def build_parser():
     s.add_argument("--scheme", choices=("auto", "analytic", "projection", "moving-interface"),
                    default="auto", help="(auto: exact for inviscid, projection otherwise)")
     s.add_argument("--preset", choices=("fast", "default", "fine"), default="default",
-                   help="accuracy preset for nz, courant, stepping and dtype (default); see "
-                        "docs/speed_accuracy.md for each one's error and cost")
+                   help="accuracy preset for nz, courant, stepping, dtype and record-every "
+                        "(default); see docs/speed_accuracy.md for each one's error and cost")
     s.add_argument("--nz", type=int, default=None, help="number of cells (preset: 200)")
     s.add_argument("--stepping", choices=("explicit", "implicit"), default=None,
                    help="projection time step: explicit eq. (29) or implicit backward Euler with "
@@ -90,8 +90,8 @@ def build_parser():
                         "moving-interface scheme")
     s.add_argument("--dt-max", type=float, default=1e-4,
                    help="largest (and first) step of the moving-interface scheme [s] (1e-4)")
-    s.add_argument("--record-every", type=int, default=1,
-                   help="record b every this many steps (1)")
+    s.add_argument("--record-every", type=int, default=None,
+                   help="record b every this many steps (preset: 1)")
     s.add_argument("--interface", choices=("continuous", "eq32", "eq31"), default="continuous",
                    help="reconstruction of b from U (continuous: differentiable form of eq. 32)")
     s.add_argument("--json", metavar="PATH", help="write the results as JSON")

@@ -36,12 +36,16 @@ MAX_IMPLICIT_COURANT = 1e6  # 2 nu dt / dZ^2 of an implicit step; beyond, dt is 
 BLOCK_STEPS = 64  # steps per block of the projection driver (observables computed per block)
 BLOCK_CELLS = 2**20  # at most this many values of the block's profiles (8 MiB in float64)
 
-#: Named accuracy presets of the projection scheme, from the measured speed/accuracy front
-#: (docs/speed_accuracy.md, where each one's error and cost are reported).
+#: Named accuracy presets, from the measured speed/accuracy front of docs/speed_accuracy.md
+#: (theta = 22 deg, nu = 5e-5: rms error of b over [0, 0.9 t_stop], relative error of t_stop,
+#: wall time on 2 CPU cores): fast 2.2e-4 m, 1.1e-3, 0.5 ms (quick calibrations); default
+#: 4.8e-6 m, 3.6e-5, 13 ms; fine 6.5e-7 m, 2.3e-6, 0.42 s (final figures). Implicit steps
+#: dominate at none of these targets (the report says where they come close), so no preset uses
+#: them.
 PRESETS = {
-    "fast": dict(nz=50, courant=0.9, stepping="explicit", dtype="float64"),
-    "default": dict(nz=200, courant=0.9, stepping="explicit", dtype="float64"),
-    "fine": dict(nz=800, courant=0.9, stepping="explicit", dtype="float64"),
+    "fast": dict(nz=25, courant=0.9, stepping="explicit", dtype="float64", record_every=10),
+    "default": dict(nz=200, courant=0.9, stepping="explicit", dtype="float64", record_every=1),
+    "fine": dict(nz=800, courant=0.9, stepping="explicit", dtype="float64", record_every=10),
 }
 
 
@@ -138,12 +142,13 @@ def block_size(nz, record_every):
 
 
 def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapshots=None,
-         courant=None, record_every=1, dtype=None, interface="continuous", dt_max=DT0,
+         courant=None, record_every=None, dtype=None, interface="continuous", dt_max=DT0,
          stepping=None) -> Plan:
     """Fix the scheme, grid and time steps for a concrete, validated scene.
 
-    preset: "fast", "default" or "fine" (:data:`PRESETS`): values of nz, courant, stepping and
-    dtype for the settings left at None (default: nz = 200, courant = 0.9, explicit, float64).
+    preset: "fast", "default" or "fine" (:data:`PRESETS`): values of nz, courant, stepping, dtype
+    and record_every for the settings left at None (default: nz = 200, courant = 0.9, explicit,
+    float64, b recorded every step).
 
     nz: cells (>= 4); t_end: end time [s] (default: the stopping bound of the module docstring);
     snapshots: times [s] of U(Z) profiles (default: 0, 1/4, 1/2, 3/4 of t_end);
@@ -157,9 +162,10 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
 
     validate(scene)
     validation.check_choice("preset", preset, tuple(PRESETS))
-    given = dict(nz=nz, courant=courant, stepping=stepping, dtype=dtype)
+    given = dict(nz=nz, courant=courant, stepping=stepping, dtype=dtype, record_every=record_every)
     settings = {k: PRESETS[preset][k] if v is None else v for k, v in given.items()}
-    nz, courant, stepping, dtype = (settings[k] for k in ("nz", "courant", "stepping", "dtype"))
+    nz, courant, stepping, dtype, record_every = (
+        settings[k] for k in ("nz", "courant", "stepping", "dtype", "record_every"))
     chosen, reason = choose_scheme(scene, scheme)
     if chosen != "projection" and given["stepping"] is None:
         stepping = "explicit"
