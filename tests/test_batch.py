@@ -73,3 +73,27 @@ def test_c_and_numpy_references_run_the_same_scheme(tmp_path):
     b_c, t_c = bench.run_c(handle, scene, plan)
     np.testing.assert_allclose(b_c, np.asarray(sol.b)[:len(b_c)], atol=1e-12)
     assert t_c == pytest.approx(float(sol.t_stop), abs=1e-12)
+
+
+def test_bench_quick_writes_every_documented_key(tmp_path):
+    # `jaxflow bench --quick --json`: the keys the README and issue name, finite where measured.
+    # (The timings themselves are not asserted: they are benchmarks, not tests.)
+    import json
+
+    from jaxflow.cli import main
+    path = tmp_path / "bench.json"
+    assert main(["bench", "--quick", "--quiet", "--json", str(path)]) == 0
+    r = json.loads(path.read_text())
+    for key in ("jax_ms", "c_ms", "numpy_ms", "ratio_vs_c", "compile_s"):
+        assert key in r["forward"], key
+    for key in ("value_ms", "value_and_grad_ms", "ratio_value_and_grad_vs_value",
+                "compile_value_s", "compile_value_and_grad_s"):
+        assert np.isfinite(r["gradient"][key]), key
+    assert r["gradient"]["forward_vs_reverse_gradient_max_rel_difference"] < 1e-8
+    for key in ("forward_temp_mib", "gradient_forward_mode_temp_mib",
+                "gradient_reverse_mode_temp_mib"):
+        # neither gradient stores the 1e5-step trajectory (152 MiB)
+        assert r["memory"][key] < 0.1 * r["memory"]["trajectory_mib"], key
+    assert r["batch"]["size"] == 64 and r["batch"]["per_simulation_ms"] > 0.0
+    if r["forward"]["c_ms"] is not None:
+        assert r["forward"]["c_max_b_difference_m"] <= 1e-12
