@@ -39,14 +39,15 @@ def forward():
     plan = jf.plan(scene, nz=200)
     full = dataclasses.replace(plan, stop_early=False)
     a, b = jf.simulate(scene, plan=plan), jf.simulate(scene, plan=full)
-    same = bool(np.array_equal(np.asarray(a.b), np.asarray(b.b))
-                and np.array_equal(np.asarray(a.U), np.asarray(b.U))
-                and float(a.t_stop) == float(b.t_stop))
+    # The same arithmetic, compiled as two programs: XLA may order a sum differently in each, so
+    # the outputs agree to the last bit or two rather than bit for bit.
+    diff = {k: float(np.max(np.abs(np.asarray(getattr(a, k)) - np.asarray(getattr(b, k)))))
+            for k in ("b", "U", "t_stop")}
     times = interleaved({
         "skip": lambda: jax.block_until_ready(jf.simulate(scene, plan=plan)),
         "no_skip": lambda: jax.block_until_ready(jf.simulate(scene, plan=full))}, REPEATS)
     return {"n_steps": plan.n_steps, "t_end_s": plan.t_end, "t_stop_s": float(a.t_stop),
-            "identical_outputs": same, "skip_ms": 1e3 * times["skip"],
+            "max_difference": diff, "skip_ms": 1e3 * times["skip"],
             "no_skip_ms": 1e3 * times["no_skip"], "saving": 1.0 - times["skip"] / times["no_skip"]}
 
 
@@ -117,7 +118,10 @@ def report(r):
         "",
         f"Constant nu = 5e-5 m^2/s, theta = 22 deg, nz = 200: {f['n_steps']} steps planned to "
         f"the inviscid bound t = {f['t_end_s']:.3f} s; the layer stops at {f['t_stop_s']:.4f} s. "
-        f"Outputs identical with and without the skip: **{f['identical_outputs']}**.",
+        "Largest difference of the outputs with and without the skip: "
+        f"b {f['max_difference']['b']:.1e} m, U {f['max_difference']['U']:.1e} m/s, t_stop "
+        f"{f['max_difference']['t_stop']:.1e} s (round-off: the two programs may sum in another "
+        "order).",
         "",
         "| | wall time [ms] |",
         "| --- | --- |",
@@ -150,8 +154,12 @@ def report(r):
             lines.append(f"| {name} | {key} | {e['wall_time_s']:.1f} | {e['steps']} | {shown} |")
         lines.append(f"| {name} | saving | {100 * c['saving']:.0f}% | | |")
     lines += ["", "The economical and full misfits differ only by the coarser b(t) record of "
-              "slopes without b(t) data, which no residual uses, so their values agree to "
-              "round-off; the fitted parameters agree accordingly.", ""]
+              "slopes without b(t) data, which no residual uses, and by round-off, so their values "
+              "agree to ~1e-15; the optimiser's path is sensitive to such differences (it may take "
+              "a different number of steps), and the fitted parameters then agree within their "
+              "uncertainties rather than to round-off. A whole calibration also pays its "
+              "compilation (about 10 s) either way, which the per-evaluation times above exclude.",
+              ""]
     return "\n".join(lines)
 
 

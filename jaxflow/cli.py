@@ -16,6 +16,8 @@ import sys
 import tempfile
 import time
 
+from jaxflow._files import staged
+
 PROFILE_CHOICES = ("linear", "exponential", "bagnold")
 RHEOLOGY_CHOICES = ("inviscid", "constant", "mu-i")
 
@@ -132,25 +134,6 @@ def scene_from_args(args):
                                  rheology=rheology)
 
 
-def _atomic_write(path, write):
-    """Call write(tmp_path) next to ``path`` and return tmp; nothing is left behind on failure."""
-    if os.path.isdir(path):
-        raise ValueError(f"output path {path!r} is a folder")
-    directory = os.path.dirname(os.path.abspath(path))
-    try:
-        os.makedirs(directory, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=directory, prefix=".jaxflow-", suffix=".tmp")
-    except OSError as err:
-        raise ValueError(f"cannot write {path!r}: {err.strerror}") from None
-    os.close(fd)
-    try:
-        write(tmp)
-        return tmp
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def run_simulate(args, log):
     import jax
 
@@ -183,12 +166,12 @@ def run_simulate(args, log):
             def dump(tmp):
                 with open(tmp, "w") as f:
                     json.dump(record, f, indent=1, allow_nan=False)
-            pending.append((_atomic_write(args.json, dump), args.json))
+            pending.append((staged(args.json, dump), args.json))
         if args.plot:
             title = (f"theta = {args.theta:g} deg, delta = {args.delta:g} deg, {args.profile}, "
                      f"{scene.rheology.name}" + (f" nu = {args.nu:g} m^2/s"
                                                  if args.rheology == "constant" else ""))
-            pending.append((_atomic_write(args.plot, lambda tmp: plot_solution(sol, tmp, title)),
+            pending.append((staged(args.plot, lambda tmp: plot_solution(sol, tmp, title)),
                             args.plot))
         for tmp, final in pending:
             os.replace(tmp, final)
@@ -213,7 +196,7 @@ def run_calibrate(args, log):
     for path in (json_path, plot_path):
         _check_output_path(path)
     record = calibrate(campaign, json_path=json_path, resume=args.resume, log=log)
-    tmp = _atomic_write(plot_path, lambda tmp: plot_fit(Misfit(campaign), record, tmp))
+    tmp = staged(plot_path, lambda tmp: plot_fit(Misfit(campaign), record, tmp))
     os.replace(tmp, plot_path)
     shown = ", ".join(
         f"{n} = {v:.6g}" + (f" ± {record['uncertainty'][n]:.2g}"
@@ -271,7 +254,7 @@ def run_bench(args, log):
         def dump(tmp):
             with open(tmp, "w") as out:
                 json.dump(record, out, indent=1)
-        os.replace(_atomic_write(args.json, dump), args.json)
+        os.replace(staged(args.json, dump), args.json)
         log(f"jaxflow bench: wrote {args.json}")
     else:
         print(json.dumps(record, indent=1))

@@ -253,11 +253,23 @@ def batch(repeats, size=BATCH):
             "note": "under vmap every scene runs the whole plan (no skip after its stop)"}
 
 
+def cpu_model():
+    """The CPU's model name where the system says it (Linux), else the machine type."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def run(quick=False, log=print):
     """All benchmarks; quick: fewer repetitions and a coarser gradient grid (under a minute)."""
     repeats = 5 if quick else 15
-    record = {"machine": {"platform": platform.platform(), "processor": platform.processor()
-                          or platform.machine(), "cpus": os.cpu_count(),
+    record = {"machine": {"platform": platform.platform(), "processor": cpu_model(),
+                          "cpus": os.cpu_count(),
                           "jax": jax.__version__, "device": str(jax.devices()[0])},
               "quick": quick, "repeats": repeats, "statistic": "median of interleaved repeats"}
     with tempfile.TemporaryDirectory(prefix="jaxflow-bench-") as workdir:

@@ -7,7 +7,9 @@ hundreds of steps and a tuned step size. Gradients come from forward mode
 (:meth:`~jaxflow.calibrate.model.Misfit.objective`).
 
 Convergence: the relative decrease of the misfit over a step falls below ``tolerance``, or the
-gradient in the unconstrained variables falls below 1e-10 in norm.
+gradient in the unconstrained variables falls below 1e-10 in norm. A point that converges with a
+parameter on a bound is restarted once from the middle of that parameter's range (the transform is
+flat at the bounds, so L-BFGS can stall there with the optimum inside); the history marks it.
 
 Uncertainty: Gauss-Newton. With J the Jacobian of the weighted residuals with respect to the
 parameters in physical units (forward mode, one column per parameter), the covariance is
@@ -19,10 +21,9 @@ not constrain: the record says so and gives the null direction.
 from __future__ import annotations
 
 import json
-import os
+import math
 import pathlib
 import sys
-import tempfile
 import time
 
 import jax
@@ -30,30 +31,18 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jaxflow._files import atomic_write
 from jaxflow.calibrate.model import Misfit
 
 GRADIENT_TOLERANCE = 1e-10
-
-
-def _atomic_write_bytes(path, write):
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".jaxflow-", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+BOUND_FRACTION = 1e-6  # a parameter within this fraction of its range from a bound is on it
 
 
 def write_json(path, record):
     def dump(tmp):
         with open(tmp, "w") as f:
             json.dump(record, f, indent=1)
-    _atomic_write_bytes(path, dump)
+    atomic_write(path, dump)
 
 
 def uncertainty(misfit, values):
@@ -127,6 +116,19 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
             _save_checkpoint(checkpoint, x, state, k + 1, history)
         change = abs(previous - value) / max(abs(previous), 1e-300)
         if (change < campaign.tolerance and k > 0) or gnorm < GRADIENT_TOLERANCE:
+            # A parameter pinned on a bound has a vanishing gradient in x (the sigmoid is flat
+            # there), where L-BFGS stalls even when the optimum is inside: check it once more
+            # from the middle of that parameter's range.
+            s = np.asarray(jax.nn.sigmoid(x))
+            pinned = (s < BOUND_FRACTION) | (s > 1.0 - BOUND_FRACTION)
+            if pinned.any() and not any("restart" in h for h in history):
+                moved = [n for n, on in zip(names, pinned, strict=True) if on]
+                history[-1]["restart"] = moved
+                log(f"jaxflow calibrate: {', '.join(moved)} on a bound; restarting L-BFGS from "
+                    "the middle of its range")
+                x = jnp.where(jnp.asarray(pinned), 0.0, x)
+                state, previous = opt.init(x), math.inf
+                continue
             converged = True
             break
         previous = value
@@ -166,7 +168,7 @@ def _save_checkpoint(path, x, state, step, history):
     def write(tmp):
         with open(tmp, "wb") as f:
             np.savez(f, x=np.asarray(x), step=step, history=json.dumps(history), **arrays)
-    _atomic_write_bytes(path, write)
+    atomic_write(path, write)
 
 
 def _load_checkpoint(path, template, names):
