@@ -213,18 +213,18 @@ def report(rows, conv, laws, seconds):
         "| scheme, refinement | resolutions | order of b(t) | order of t_stop |",
         "| --- | --- | --- | --- |",
     ]
-    c = conv["projection_grid"]
-    lines.append(f"| projection, nz (dt ∝ dZ², courant 0.9) | nz = {c['nz']} → 2nz | "
-                 f"{c['order_b']:.2f} | {c['order_t_stop']:.2f} (from nz ≥ 100) |")
-    c = conv["projection_dt"]
-    lines.append(f"| projection, time step at nz = 200 | courant = {c['courant']} → half | "
-                 f"{c['order_b']:.2f} | {c['order_t_stop']:.2f} |")
-    c = conv["moving_interface_grid"]
-    lines.append(f"| moving interface, nY (dt_max = 2e-5 s) | nY = {c['nY']} → 2nY | "
-                 f"{c['order_b']:.2f} | {c['order_t_stop']:.2f} |")
-    c = conv["moving_interface_dt"]
-    lines.append(f"| moving interface, dt_max at nY = 100 | dt_max = {c['dt_max']} s → half | "
-                 f"{c['order_b']:.2f} | {c['order_t_stop']:.2f} |")
+    rows = (("projection_grid", "projection, nz (dt ∝ dZ², courant 0.9)", "nz = {} → 2nz",
+             "nz", " (from nz ≥ 100)"),
+            ("projection_dt", "projection, time step at nz = 200", "courant = {} → half",
+             "courant", ""),
+            ("moving_interface_grid", "moving interface, nY (dt_max = 2e-5 s)", "nY = {} → 2nY",
+             "nY", ""),
+            ("moving_interface_dt", "moving interface, dt_max at nY = 100",
+             "dt_max = {} s → half", "dt_max", ""))
+    for key, label, resolutions, field, note in rows:
+        c = conv[key]
+        lines.append(f"| {label} | {resolutions.format(c[field])} | {c['order_b']:.2f} | "
+                     f"{c['order_t_stop']:.2f}{note} |")
     lines += [
         "",
         "The projection scheme is about second order in dZ with dt ∝ dZ² (its time error is first "

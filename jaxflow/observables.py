@@ -97,10 +97,17 @@ def interface_position(U, h, C0):
 def interface_positions(U, h, C0):
     """:func:`interface_position` of every row of U, shape (K, nz) [m].
 
-    Both row sums (the weighted estimates and the resting count of :func:`resting_floor`) are
-    taken by one matrix product with a vector of ones: on the CPU, XLA runs that far faster than
-    a row reduction of a fused elementwise expression, and this reconstruction is the costliest
-    part of a projection step block.
+    The resting floor: U >= 0 increases with Z, so the interface lies above the cells at rest.
+    Counting a cell as at rest with weight 1 - s(U_j / threshold), s a C^1 smoothstep from 0 to 1
+    and threshold = C0 dZ^2 / 2, gives a count n that varies continuously as cells start moving;
+    b is kept above (n - 3/2) dZ. On the parabola of eq. (7) the cells below the threshold are
+    those within one cell of the interface, so the floor stays a cell or more below b and does
+    not act. It acts where the parabola has not formed (early in a run, or as theta -> delta where
+    it is wider than the layer), and there it stops b from dropping towards the bed.
+
+    Both row sums (the weighted estimates and the resting count) are taken by one matrix product
+    with a vector of ones: on the CPU, XLA runs that far faster than a row reduction of a fused
+    elementwise expression, and this reconstruction is the costliest part of a block of steps.
     """
     nz = U.shape[-1]
     dz = h / nz
@@ -113,25 +120,8 @@ def interface_positions(U, h, C0):
     terms = jnp.stack([w * b_j, 1.0 - x * x * (3.0 - 2.0 * x)], axis=-1)
     sums = jnp.einsum("kjm,j->km", terms, jnp.ones(nz, U.dtype))
     b = sums[:, 0] + (1.0 - psi[:, -1]) * h
-    floor = (sums[:, 1] - 1.5) * dz  # resting_floor
+    floor = (sums[:, 1] - 1.5) * dz
     return jnp.clip(jnp.maximum(b, floor), 0.0, h)
-
-
-def resting_floor(U, h, threshold):
-    """A lower bound for the interface from the cells that are (nearly) at rest [m].
-
-    U >= 0 increases with Z, so the interface lies above the cells at rest. Counting a cell as at
-    rest with weight 1 - s(U_j / threshold), s a C^1 smoothstep from 0 to 1, gives a count n that
-    varies continuously as cells start moving; the floor is (n - 3/2) dZ. On the parabola of
-    eq. (7) with the threshold of eq. (32), the cells below the threshold are those within one cell
-    of the interface, so the floor stays a cell or more below b and does not act. It acts where
-    the parabola has not formed (early in a run, or as theta -> delta where it is wider than the
-    layer), and there it stops b from dropping towards the bed.
-    """
-    nz = U.shape[-1]
-    x = jnp.clip(U / threshold, 0.0, 1.0)
-    resting = jnp.sum(1.0 - x * x * (3.0 - 2.0 * x))
-    return (resting - 1.5) * (h / nz)
 
 
 INTERFACES = {

@@ -38,8 +38,8 @@ BLOCK_CELLS = 2**20  # at most this many values of the block's profiles (8 MiB i
 
 #: Named accuracy presets, from the measured speed/accuracy front of docs/speed_accuracy.md
 #: (theta = 22 deg, nu = 5e-5: rms error of b over [0, 0.9 t_stop], relative error of t_stop,
-#: wall time on 2 CPU cores): fast 2.2e-4 m, 1.1e-3, 0.5 ms (quick calibrations); default
-#: 4.8e-6 m, 3.6e-5, 13 ms; fine 6.5e-7 m, 2.3e-6, 0.42 s (final figures). Implicit steps
+#: wall time on 2 CPU cores): fast 2.2e-4 m, 1.1e-3, 0.34 ms (quick calibrations); default
+#: 4.8e-6 m, 3.6e-5, 12 ms; fine 6.5e-7 m, 2.3e-6, 0.43 s (final figures). Implicit steps
 #: dominate at none of these targets (the report says where they come close), so no preset uses
 #: them.
 PRESETS = {
@@ -204,13 +204,14 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
         # The CFL-limited end of the run moves b by at most a fraction dY of h - b per step: about
         # nY ln(nY) / courant steps; twice that, plus the steps of dt_max, is the budget.
         spare = math.ceil(2.0 * nz * math.log(nz) / courant) + 10_000
-        budget = t_end / dt_max + spare
-        if budget > MAX_STEPS:
+        if spare >= MAX_STEPS:
+            raise ValueError(f"nz = {nz} needs a moving-interface step budget above {MAX_STEPS}; "
+                             "use fewer cells")
+        if t_end / dt_max + spare > MAX_STEPS:
             raise ValueError(
-                f"dt_max = {dt_max:g} s with t_end = {t_end:g} s allows {budget:.3g} steps of the "
-                f"moving-interface scheme; at most {MAX_STEPS} are allowed: valid range dt_max >= "
-                f"{t_end / (MAX_STEPS - spare):.3g} s" if MAX_STEPS > spare else
-                f"nz = {nz} needs a step budget above {MAX_STEPS}: use fewer cells")
+                f"dt_max = {dt_max:g} s with t_end = {t_end:g} s needs more than {MAX_STEPS} "
+                f"moving-interface steps; valid range dt_max >= "
+                f"{t_end / (MAX_STEPS - spare):.3g} s")
         return Plan(
             scheme=chosen, reason=reason, nz=nz, n_steps=math.ceil(t_end / dt_max) + spare,
             dt=dt_max, record_every=1, snapshot_times=checked(snapshots, t_end), dtype=dtype,

@@ -9,7 +9,6 @@ here with ``cc -O3 -march=native``; a NumPy loop is timed too, as what a user wo
 from __future__ import annotations
 
 import ctypes
-import dataclasses
 import math
 import os
 import pathlib
@@ -145,10 +144,9 @@ def forward(repeats, workdir):
         record["c_max_b_difference_m"] = float(np.max(np.abs(b_c[:n] - np.asarray(sol.b)[:n])))
         record["c_t_stop_difference_s"] = abs(t_c - t_stop)
         candidates["c"] = lambda: run_c(handle, scene, plan)
-    numpy_plan = plan if repeats > 3 else dataclasses.replace(plan)
     times = interleaved(candidates, repeats)
     np_start = time.perf_counter()
-    b_np, t_np = run_numpy(scene, numpy_plan)
+    b_np, t_np = run_numpy(scene, plan)
     numpy_s = time.perf_counter() - np_start  # one run: it takes seconds
     record["numpy_t_stop_difference_s"] = abs(t_np - t_stop)
     record.update({
