@@ -6,8 +6,8 @@
    inviscid stopping bound, eq. 17), with and without skipping the blocks after the stop: the
    outputs must be identical, and the wall times are medians of interleaved repetitions.
 2. The misfit and its gradient for the bundled campaigns, ``Misfit(economical=True)`` (each slope
-   simulated only as far as its data need, b(t) only where observed, no steps after the stop)
-   against ``economical=False`` (every slope run to the stopping bound at the box corner, b(t) at
+   simulated only as far as its data need, b only at the observation times, no steps after the
+   stop) against ``economical=False`` (every slope run to the stopping bound at the box corner, b at
    every step, no skip).
 3. Whole calibrations (``jaxflow.calibrate.calibrate``) of the quick-start and Table 1 campaigns,
    both ways: wall time, and the fitted parameters (which must agree).
@@ -153,9 +153,9 @@ def report(r):
             shown = ", ".join(f"{k} = {v:.6g}" for k, v in e["parameters"].items())
             lines.append(f"| {name} | {key} | {e['wall_time_s']:.1f} | {e['steps']} | {shown} |")
         lines.append(f"| {name} | saving | {100 * c['saving']:.0f}% | | |")
-    lines += ["", "The economical and full misfits differ only by the coarser b(t) record of "
-              "slopes without b(t) data, which no residual uses, and by round-off, so their values "
-              "agree to ~1e-15; the optimiser's path is sensitive to such differences (it may take "
+    lines += ["", "Both misfits take b at an observation time from the profiles of the two steps "
+              "around it (Solution.snapshot_b); the full one also records b at every step, which no "
+              "residual uses. They differ only by round-off, so their values agree to ~1e-15; the optimiser's path is sensitive to such differences (it may take "
               "a different number of steps), and the fitted parameters then agree within their "
               "uncertainties rather than to round-off. A whole calibration also pays its "
               "compilation (about 10 s) either way, which the per-evaluation times above exclude.",

@@ -1,4 +1,4 @@
-"""Frozen dataclasses that are JAX pytrees.
+"""Frozen dataclasses that are JAX pytrees, and derivatives of pytree functions along directions.
 
 Fields marked ``static(...)`` are part of the tree structure (hashed, never traced); every other
 field is a leaf, so ``jax.grad`` of a function of the object returns an object of the same type
@@ -29,3 +29,15 @@ def pytree_dataclass(cls):
     meta = [f.name for f in fields if f.metadata.get("static", False)]
     data = [f.name for f in fields if not f.metadata.get("static", False)]
     return jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
+
+
+def along(f, primals, tangents):
+    """(f(*primals), the derivatives of f along P directions) in forward mode.
+
+    ``tangents`` is None (no derivatives: the second item is None) or a tuple like ``primals`` whose
+    leaves carry a leading axis P; the derivatives come with a leading axis P on every leaf of the
+    output, f(*primals) without it (computed once, not once per direction).
+    """
+    if tangents is None:
+        return f(*primals), None
+    return jax.vmap(lambda *t: jax.jvp(f, primals, t), out_axes=(None, 0))(*tangents)

@@ -21,9 +21,11 @@ class Solution:
     stopped by the end; t_c, b_min: time [s] and
     value [m] of the lowest interface; Z: cell centres [m], shape (nz,); snapshot_times [s], shape
     (K,); U: velocity profiles at snapshot_times [m/s], shape (K, nz), linearly interpolated between
-    steps; courant: achieved 2 nu_max dt / dZ^2 of the projection scheme (must be <= 1 for
-    stability), or the largest dt |b'| / ((h - b) dY) of the moving-interface scheme (eq. 25,
-    exceeded on the first step and where b' accelerates, since the step uses the previous b').
+    steps; snapshot_b: interface position at snapshot_times [m], shape (K,), as b(t) recorded at
+    every step and interpolated linearly in time would give it, whatever record_every is;
+    courant: achieved 2 nu_max dt / dZ^2 of the projection scheme (must be <= 1 for stability),
+    or the largest dt |b'| / ((h - b) dY) of the moving-interface scheme (eq. 25, exceeded on the
+    first step and where b' accelerates, since the step uses the previous b').
     plan: the static settings (:class:`~jaxflow.timegrid.Plan`).
     """
 
@@ -35,6 +37,7 @@ class Solution:
     Z: object
     snapshot_times: object
     U: object
+    snapshot_b: object
     courant: object
     plan: Plan = static()
 
@@ -54,9 +57,10 @@ class Solution:
             "t_c": float(self.t_c),
             "b_min": float(self.b_min),
             "profiles": [
-                {"t": float(ts), "Z": np.asarray(self.Z, dtype=float).tolist(),
+                {"t": float(ts), "b": float(b), "Z": np.asarray(self.Z, dtype=float).tolist(),
                  "U": np.asarray(u, dtype=float).tolist()}
-                for ts, u in zip(np.asarray(self.snapshot_times), np.asarray(self.U), strict=True)
+                for ts, b, u in zip(np.asarray(self.snapshot_times), np.asarray(self.snapshot_b),
+                                    np.asarray(self.U), strict=True)
             ],
             "numerics": {
                 "nz": self.plan.nz, "n_steps": self.plan.n_steps, "dt": self.plan.dt,

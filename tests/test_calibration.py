@@ -154,11 +154,24 @@ def test_misfit_gradient_matches_central_differences(misfit):
 
 
 def test_forward_and_reverse_mode_agree(misfit):
+    # JAX's reverse mode through the scan, JAX's forward mode, and the fit's own forward mode
+    # (Misfit.jacobian_physical / value_and_gradient: the derivative rows carried through the
+    # steps by solve_jvp): the same derivative in three orders, so agreement to round-off.
     m, p0, _ = misfit
     rev = np.asarray(jax.grad(m.value_physical)(p0))
     J = np.asarray(jax.jacfwd(m.residuals_physical)(p0))
     r = np.asarray(m.residuals_physical(p0))
     np.testing.assert_allclose(2.0 * J.T @ r, rev, rtol=1e-9)
+    r_rows, J_rows = (np.asarray(a) for a in m.jacobian_physical(p0))
+    np.testing.assert_allclose(r_rows, r, rtol=1e-12, atol=1e-12 * np.max(np.abs(r)))
+    np.testing.assert_allclose(J_rows, J, rtol=0, atol=1e-9 * np.max(np.abs(J)))
+    x = m.to_unconstrained(np.asarray(p0))
+    value, grad = m.value_and_gradient(x)
+    assert float(value) == pytest.approx(float(r @ r), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(jax.grad(m.objective)(x)), np.asarray(grad), rtol=1e-14)
+    # the chain rule through p = p(x): grad_x = grad_p dp/dx
+    dp_dx = np.diag(np.asarray(jax.jacfwd(m.to_physical)(x)))
+    np.testing.assert_allclose(np.asarray(grad), rev * dp_dx, rtol=1e-9)
 
 
 def test_taylor_remainder_falls_like_h_squared(misfit, record_property):

@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from jaxflow.cli import main
@@ -22,7 +23,10 @@ def test_default_run_writes_json_and_plot(tmp_path):
     assert record["scene"]["rheology"] == {"kind": "constant", "nu": 5e-5}
     assert len(record["t"]) == len(record["b"]) and record["t"][0] == 0.0
     assert isinstance(record["t_stop"], float) and 0.5 < record["t_stop"] < 1.4
-    assert all(set(p) == {"t", "Z", "U"} and len(p["Z"]) == 50 for p in record["profiles"])
+    assert all(set(p) == {"t", "b", "Z", "U"} and len(p["Z"]) == 50 for p in record["profiles"])
+    # b at each profile's time is b(t) interpolated (b recorded every step by default; round-off)
+    for p in record["profiles"]:
+        assert p["b"] == pytest.approx(np.interp(p["t"], record["t"], record["b"]), abs=1e-15)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not [f for f in os.listdir(tmp_path) if f.startswith(".jaxflow-")]
 

@@ -53,7 +53,7 @@ def test_obstacle_solve_is_exact(r):
     M = obstacle_matrix(r, nz)
     for _ in range(5):
         U = np.cumsum(np.where(np.arange(nz) < rng.integers(0, nz), 0.0, rng.random(nz)))
-        V = np.asarray(step(jnp.asarray(U), scene, aux))
+        V = np.asarray(step(jnp.asarray(U)[None], scene, aux)[0])
         ours = np.maximum(V, 0.0)
         ref = primal_dual_active_set(M, U - dt * S)
         assert np.max(np.abs(ours - ref)) <= 1e-10 * max(U.max(), 1.0)

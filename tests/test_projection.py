@@ -102,6 +102,60 @@ def test_snapshots_interpolate_linearly_between_steps():
     np.testing.assert_allclose(U[1], 0.5 * (U[0] + U[2]), rtol=1e-14, atol=1e-16)
 
 
+@pytest.mark.parametrize("record_every", [1, 64])
+@pytest.mark.parametrize("rheology", [jf.ConstantViscosity(5e-5), jf.MuI()], ids=["nu", "mu-i"])
+def test_snapshot_b_is_b_of_every_step_interpolated(rheology, record_every):
+    # snapshot_b is built from the profiles of the two steps around each time and the C0 of the
+    # block they lie in, so it must equal interpolating b recorded at every step whatever the
+    # record cadence: to round-off (1e-15 m, a millionth of a micrometre). The times cover several
+    # snapshots in one block, the first and the last step, and times after the stop (b = h there).
+    scene = jf.Scene.from_degrees(22.0, 26.0, rheology=rheology)
+    every_step = jf.simulate(scene, nz=60, record_every=1, t_end=1.6)
+    dt = every_step.plan.dt
+    times = (0.0, 0.3 * dt, 5 * dt, 5.5 * dt, 6 * dt, 63.2 * dt, 0.41, 0.410001,
+             float(every_step.t_stop) + 30 * dt, every_step.plan.n_steps * dt)
+    sol = jf.simulate(scene, nz=60, record_every=record_every, t_end=1.6, snapshots=times)
+    expected = np.interp(times, np.asarray(every_step.t), np.asarray(every_step.b))
+    np.testing.assert_allclose(np.asarray(sol.snapshot_b), expected, rtol=0, atol=1e-15)
+    assert float(sol.snapshot_b[-1]) == pytest.approx(float(scene.h))
+
+
+@pytest.mark.parametrize(("case", "record_every"), [
+    ("nu explicit", 1), ("nu explicit", 64), ("mu-i explicit", 64), ("nu implicit", 1)])
+def test_solve_jvp_equals_forward_mode_autodiff(case, record_every):
+    # record_every 1: every block keeps all its profiles; 64: blocks without a snapshot keep only
+    # their last one and are redone in full where the layer stops.
+    # solve_jvp runs the derivative rows through the steps with U; jax.jacfwd of solve runs JAX's
+    # own linearisation. The same derivative evaluated in a different order: agreement to the
+    # accumulated round-off. Derivatives: 1e-11 of their largest entry; measured at most 1e-13, on
+    # t_c, which divides by a second difference of b in time. Values: the U row runs through the
+    # stacked stencil, compiled differently from the one-row run, so they agree to round-off only;
+    # rtol 1e-12 (measured 3e-14).
+    from jaxflow.schemes.projection import solve, solve_jvp
+
+    rheology, stepping = case.split()
+
+    def scene_of(p):
+        law = jf.ConstantViscosity(p[0]) if rheology == "nu" else jf.MuI(mu2=p[0])
+        return viscous(b0=p[2]).replace(rheology=law, delta=p[1])
+    p0 = jnp.asarray([5e-5 if rheology == "nu" else 0.55, np.deg2rad(26.0), 0.005])
+    plan = jf.plan(scene_of(p0), nz=40, snapshots=(0.0, 0.1, 0.3123, 0.5), t_end=1.5,
+                   record_every=record_every, stepping=stepping,
+                   courant=5.0 if stepping == "implicit" else 0.9)
+    reference = solve(scene_of(p0), plan)
+    J = jax.jacfwd(lambda p: solve(scene_of(p), plan))(p0)
+    tangents = jax.vmap(lambda e: jax.jvp(scene_of, (p0,), (e,))[1])(jnp.eye(3))
+    sol, dsol = solve_jvp(scene_of(p0), tangents, plan)
+    assert np.isfinite(float(sol.t_stop))
+    for name in ("t", "b", "t_stop", "t_c", "b_min", "U", "snapshot_b", "courant"):
+        np.testing.assert_allclose(np.asarray(getattr(sol, name)),
+                                   np.asarray(getattr(reference, name)), rtol=1e-12, atol=1e-17)
+        expected = np.moveaxis(np.asarray(getattr(J, name)), -1, 0)
+        scale = max(np.max(np.abs(expected)), 1e-300)
+        np.testing.assert_allclose(np.asarray(getattr(dsol, name)), expected, rtol=0,
+                                   atol=1e-11 * scale)
+
+
 def test_float32_agrees_with_float64(record_property):
     # Single precision carries ~6e-8 relative error per operation; a random walk over 1.5e4
     # steps on O(1 m/s) velocities moves the interface by ~1e-7 m. The bounds (1e-6 m rms, a

@@ -23,7 +23,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxflow as jf
+from jaxflow._pytree import along
 from jaxflow.observables import resolved_curvature
+from jaxflow.schemes import projection
 
 C_SOURCE = pathlib.Path(__file__).with_name("projection.c")
 C_FLAGS = ("-O3", "-march=native", "-shared", "-fPIC")
@@ -199,7 +201,8 @@ def gradient(repeats, nz):
         "steps_per_slope": [g_["plan"].n_steps for g_ in misfit.groups],
         "value_ms": 1e3 * times["value"], "value_and_grad_ms": 1e3 * times["value_and_grad"],
         "ratio_value_and_grad_vs_value": times["value_and_grad"] / times["value"],
-        "mode": "forward (jax.jacfwd inside a custom VJP, Misfit.objective)",
+        "mode": ("forward: the derivative rows ride through the steps with U "
+                 "(projection.solve_jvp), behind a custom VJP (Misfit.objective)"),
         "reverse_value_and_grad_ms": 1e3 * times["reverse"],
         "ratio_reverse_vs_value": times["reverse"] / times["value"],
         "forward_vs_reverse_gradient_max_rel_difference": float(
@@ -223,10 +226,15 @@ def memory(n_steps=100_000, nz=200):
         return jnp.mean(jf.simulate(scene.replace(rheology=jf.ConstantViscosity(nu)),
                                     plan=plan).b)
 
+    def mean_b_derivative(nu):  # the calibration's forward mode (Misfit.value_and_gradient)
+        s, ds = along(lambda nu: scene.replace(rheology=jf.ConstantViscosity(nu)), (nu,),
+                      (jnp.ones(1),))
+        return jnp.mean(projection.solve_jvp(s, ds, plan)[1].b)
+
     nu = jnp.asarray(5e-5)
     out = {"n_steps": plan.n_steps, "nz": nz,
            "trajectory_mib": plan.n_steps * nz * 8 / 2**20}
-    for name, f in (("forward", mean_b), ("gradient_forward_mode", jax.jacfwd(mean_b)),
+    for name, f in (("forward", mean_b), ("gradient_forward_mode", mean_b_derivative),
                     ("gradient_reverse_mode", jax.grad(mean_b))):
         analysis = jax.jit(f).lower(nu).compile().memory_analysis()
         out[f"{name}_temp_mib"] = (analysis.temp_size_in_bytes / 2**20

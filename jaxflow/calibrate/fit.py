@@ -47,7 +47,7 @@ def write_json(path, record):
 
 def uncertainty(misfit, values):
     """(standard errors, correlation, null direction or None, J) at ``values`` (physical)."""
-    J = np.asarray(jax.jacfwd(misfit.residuals_physical)(jnp.asarray(values)))
+    J = np.asarray(misfit.jacobian_physical(jnp.asarray(values))[1])
     JTJ = J.T @ J
     w, V = np.linalg.eigh(JTJ)
     if w.min() <= 1e-12 * max(w.max(), 1e-300):

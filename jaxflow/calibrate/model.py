@@ -7,9 +7,11 @@ for nu. Each slope has its own static plan (a static argument of the jitted solv
 per campaign at the corner of the parameter box that needs the smallest time step and the longest
 run (nu and mu2 at their upper bounds, delta at its lower bound), so that the CFL condition holds
 everywhere in the box. A slope is simulated only as far as its last observation, or until the
-layer has stopped when a stopping time is observed; b(t) is reconstructed at every step only for a
-slope where b(t) is observed, and the steps after the stop are skipped (``economical=False``
-turns all three off, to measure what they save: ``benchmarks/run_length.py``).
+layer has stopped when a stopping time is observed; b is reconstructed only at the observation
+times, from the profiles of the two steps around each (``Solution.snapshot_b``, equal to
+interpolating b recorded at every step), and the steps after the stop are skipped
+(``economical=False`` runs every slope to its stopping bound, records b at every step and skips
+nothing, to measure what this saves: ``benchmarks/run_length.py``).
 """
 
 from __future__ import annotations
@@ -23,7 +25,9 @@ import numpy as np
 
 import jaxflow as jf
 from jaxflow import timegrid
+from jaxflow._pytree import along
 from jaxflow.observables import threshold_height
+from jaxflow.schemes import projection
 from jaxflow.timegrid import MAX_TIME
 
 DEFAULTS = {"h": 0.02, "b0": 0.005, "initial_profile": "linear", "alpha1": 70.0, "alpha2": 0.1,
@@ -85,7 +89,7 @@ class Misfit:
         velocity = [o for o in d.velocity if o.theta_deg == theta]
         stops = [o for o in d.stopping_time if o.theta_deg == theta]
         snap_times = sorted({o.time for o in velocity}
-                            | {float(t) for o in interface if o.threshold for t in o.t})
+                            | {float(t) for o in interface for t in o.t})
         last = max([0.0, *snap_times, *(float(o.t[-1]) for o in interface)])
         worst = np.array([p.low if p.name == "delta_deg" else p.high for p in c.free])
         planning = self.scene(theta, worst)
@@ -94,9 +98,10 @@ class Misfit:
             t_end = max(1.01 * bound, last) if math.isfinite(bound) else MAX_TIME
         else:
             t_end = last if last > 0.0 else None
-        # b(t) at every step only where b(t) is observed; otherwise once per block (the stop and
-        # the profiles do not depend on it)
-        every = 1 if any(not o.threshold for o in interface) else timegrid.BLOCK_STEPS
+        # b at the observation times comes from the profiles of the steps around them
+        # (Solution.snapshot_b), so b is recorded only once per block, where the mu(I) interface
+        # curvature needs it
+        every = timegrid.BLOCK_STEPS
         plan = jf.plan(planning, nz=c.nz, t_end=t_end, snapshots=tuple(snap_times),
                        courant=c.courant, record_every=every, stepping=c.stepping)
         if not self.economical:  # the same steps, continued to the stopping bound, all recorded
@@ -112,15 +117,18 @@ class Misfit:
 
     # -- the model ------------------------------------------------------------------------------
     def _residuals_of_group(self, g, values):
-        sol = jf.simulate(self.scene(g["theta"], values), plan=g["plan"])
+        return self._residuals_of_solution(
+            g, jf.simulate(self.scene(g["theta"], values), plan=g["plan"]))
+
+    def _residuals_of_solution(self, g, sol):
         h = sol.Z[-1] + 0.5 * (sol.Z[1] - sol.Z[0])
         out = []
         for o in g["interface"]:
+            rows = [g["snap_index"][float(t)] for t in o.t]
             if o.threshold:
-                model = jnp.stack([threshold_height(sol.U[g["snap_index"][float(t)]], h,
-                                                    o.threshold) for t in o.t])
+                model = jnp.stack([threshold_height(sol.U[k], h, o.threshold) for k in rows])
             else:
-                model = jnp.interp(jnp.asarray(o.t), sol.t, sol.b)
+                model = sol.snapshot_b[jnp.asarray(rows)]
             out.append((model - o.b) / o.sigma)
         for o in g["velocity"]:
             U = sol.U[g["snap_index"][o.time]]
@@ -150,17 +158,48 @@ class Misfit:
         r = self.residuals_physical(values)
         return jnp.sum(r * r)
 
+    def linearised(self, values, directions):
+        """Residuals at physical ``values`` and their derivatives along ``directions`` (P, n).
+
+        Forward mode, every direction riding through the steps with U
+        (:func:`jaxflow.schemes.projection.solve_jvp`): one run per slope gives the residuals and
+        their P derivatives, shape (P, n_residuals).
+        """
+        parts, dots = [], []
+        for g in self.groups:
+            scene, dscene = along(lambda v, g=g: self.scene(g["theta"], v), (values,),
+                                  (directions,))
+            sol, dsol = projection.solve_jvp(scene, dscene, g["plan"])
+            r, dr = along(lambda sol, g=g: jnp.concatenate(self._residuals_of_solution(g, sol)),
+                          (sol,), (dsol,))
+            parts.append(r)
+            dots.append(dr)
+        return jnp.concatenate(parts), jnp.concatenate(dots, axis=1)
+
+    def jacobian_physical(self, values):
+        """(residuals, d residuals / d values of shape (n_residuals, n)) in physical units."""
+        values = jnp.asarray(values)
+        r, dr = self.linearised(values, jnp.eye(values.shape[0], dtype=values.dtype))
+        return r, dr.T
+
+    def value_and_gradient(self, x):
+        """The misfit at unconstrained x and its gradient, in one forward-mode run per slope."""
+        x = jnp.asarray(x)
+        values, directions = along(self.to_physical, (x,), (jnp.eye(x.shape[0], dtype=x.dtype),))
+        r, dr = self.linearised(values, directions)
+        return jnp.sum(r * r), 2.0 * dr @ r
+
     def objective(self, x):
         """The misfit at unconstrained x, whose reverse-mode derivative is computed in forward mode.
 
-        With a handful of free parameters, one forward run carrying one tangent per parameter
-        (``jax.jacfwd``, the tangents batched) costs less than reverse mode, which runs the scan
+        With a handful of free parameters, one forward run carrying the derivatives along every
+        parameter (:meth:`value_and_gradient`) costs far less than reverse mode, which runs the scan
         forward, recomputes each checkpointed block and then runs it backwards; forward mode also
         stores nothing along the run, so memory does not grow with the number of steps. A custom
         VJP makes every reverse-mode caller (``jax.grad``, the Optax line search) take this path.
         The ratio to the misfit alone is measured by ``jaxflow bench``.
         """
-        return _forward_mode_gradient(self.value)(x)
+        return _forward_mode_gradient(self.value_and_gradient)(x)
 
     def simulate(self, theta, values, snapshots=None):
         """A forward run at one slope for plotting (its own plan, to the layer's stop)."""
@@ -169,21 +208,14 @@ class Misfit:
                            courant=self.campaign.courant, stepping=self.campaign.stepping)
 
 
-def _forward_mode_gradient(f):
-    """f: R^n -> R with a custom VJP whose gradient comes from ``jax.jacfwd``."""
+def _forward_mode_gradient(value_and_gradient):
+    """The function x -> value, with a custom VJP taking the gradient from value_and_gradient."""
     @jax.custom_vjp
-    def g(x):
-        return f(x)
-
-    def forward(x):
-        def twice(x):
-            v = f(x)
-            return v, v
-        grad, value = jax.jacfwd(twice, has_aux=True)(x)
-        return value, grad
+    def f(x):
+        return value_and_gradient(x)[0]
 
     def backward(grad, cotangent):
         return (cotangent * grad,)
 
-    g.defvjp(forward, backward)
-    return g
+    f.defvjp(value_and_gradient, backward)
+    return f

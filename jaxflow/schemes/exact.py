@@ -33,6 +33,7 @@ def solve(scene, plan):
         Z=Z,
         snapshot_times=ts,
         U=analytic.velocity(scene, ts[:, None], Z[None, :]),
+        snapshot_b=analytic.interface(scene, ts),
         courant=jnp.zeros((), dtype),
         plan=plan,
     )

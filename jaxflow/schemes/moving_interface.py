@@ -166,5 +166,6 @@ def solve(scene, plan):
     return Solution(
         t=t_rec, b=b_rec, t_stop=np.asarray(t_stop), t_c=np.asarray(t_c),
         b_min=np.asarray(b_min), Z=z, snapshot_times=np.asarray(plan.snapshot_times),
-        U=snaps, courant=np.asarray(cfl_max), plan=plan,
+        U=snaps, snapshot_b=np.interp(plan.snapshot_times, t_rec, b_rec),
+        courant=np.asarray(cfl_max), plan=plan,
     )
