@@ -153,10 +153,11 @@ def report(r):
             shown = ", ".join(f"{k} = {v:.6g}" for k, v in e["parameters"].items())
             lines.append(f"| {name} | {key} | {e['wall_time_s']:.1f} | {e['steps']} | {shown} |")
         lines.append(f"| {name} | saving | {100 * c['saving']:.0f}% | | |")
-    lines += ["", "Both misfits take b at an observation time from the profiles of the two steps "
-              "around it (Solution.snapshot_b); the full one also records b at every step, which no "
-              "residual uses. They differ only by round-off, so their values agree to ~1e-15; the optimiser's path is sensitive to such differences (it may take "
-              "a different number of steps), and the fitted parameters then agree within their "
+    lines += ["", "Both misfits take b at an observation time from the profiles of the two "
+              "steps around it (Solution.snapshot_b); the full one also records b at every step, "
+              "which no residual uses. They differ only by round-off, so their values agree to "
+              "~1e-15; the optimiser's path is sensitive to such differences (it may take a "
+              "different number of steps), and the fitted parameters then agree within their "
               "uncertainties rather than to round-off. A whole calibration also pays its "
               "compilation (about 10 s) either way, which the per-evaluation times above exclude.",
               ""]

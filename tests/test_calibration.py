@@ -144,9 +144,11 @@ def test_misfit_gradient_matches_central_differences(misfit):
     # helpers.assert_matches_central_differences: the discrete map has kinks ~1e-4 apart in
     # relative parameter, and a stencil of relative width 1e-6 was seen to straddle one (FD off by
     # 2.7e-4); at 1e-8 truncation is negligible and the round-off of a misfit of ~1e5 summed over
-    # ~200 residuals is ~1e-8 relative; rtol 1e-4.
+    # ~200 residuals is ~1e-8 relative; rtol 1e-4. The gradient is the fit's (forward mode, the
+    # derivative rows through the steps); JAX's own modes are compared with it below.
     m, p0, f = misfit
-    g = np.asarray(jax.grad(m.value_physical)(p0))
+    r, J = (np.asarray(a) for a in m.jacobian_physical(p0))
+    g = 2.0 * J.T @ r
     for i in range(len(p0)):
         e = 1e-8 * abs(float(p0[i]))
         fd = (float(f(p0.at[i].add(e))) - float(f(p0.at[i].add(-e)))) / (2 * e)
@@ -180,7 +182,8 @@ def test_taylor_remainder_falls_like_h_squared(misfit, record_property):
     # map enter only at smaller h). A wrong gradient gives order 1.
     m, p0, f = misfit
     v = p0 * jnp.asarray([1.0, -0.7][: len(p0)])
-    g = jax.grad(m.value_physical)(p0)
+    r, J = m.jacobian_physical(p0)
+    g = 2.0 * J.T @ r
     f0 = float(f(p0))
     hs = np.array([1e-2, 3e-3, 1e-3, 3e-4, 1e-4])
     rem = [abs(float(f(p0 + h * v)) - f0 - h * float(g @ v)) for h in hs]

@@ -71,8 +71,6 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
     p0 = misfit.initial()
     x0 = misfit.to_unconstrained(p0)
 
-    value_and_grad = jax.jit(jax.value_and_grad(misfit.objective))
-    grad_physical = jax.jit(jax.jacfwd(misfit.value_physical))
     opt = optax.lbfgs()
 
     @jax.jit
@@ -86,12 +84,12 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
 
     log(f"jaxflow calibrate: {campaign.path}: {len(campaign.dataset.slopes)} slopes, "
         f"{campaign.dataset.n_observations} observations, free {', '.join(names)}; compiling ...")
-    f0, _ = value_and_grad(x0)
-    g0 = np.asarray(grad_physical(jnp.asarray(p0)))
+    r0, J0 = (np.asarray(a) for a in misfit.jacobian_physical(jnp.asarray(p0)))
+    f0, g0 = r0 @ r0, 2.0 * J0.T @ r0  # the misfit and its gradient in physical units
     initial = {"parameters": dict(zip(names, p0.tolist(), strict=True)), "misfit": float(f0),
                "gradient": dict(zip(names, g0.tolist(), strict=True))}
-    log(f"jaxflow calibrate: initial misfit {float(f0):.6g}; compiled in "
-        f"{time.perf_counter() - start:.1f} s")
+    log(f"jaxflow calibrate: initial misfit {float(f0):.6g} (after "
+        f"{time.perf_counter() - start:.1f} s)")
 
     checkpoint = pathlib.Path(str(json_path) + ".checkpoint.npz") if json_path else None
     x, state, done, history = x0, opt.init(x0), 0, []

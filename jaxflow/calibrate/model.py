@@ -199,7 +199,7 @@ class Misfit:
         VJP makes every reverse-mode caller (``jax.grad``, the Optax line search) take this path.
         The ratio to the misfit alone is measured by ``jaxflow bench``.
         """
-        return _forward_mode_gradient(self.value_and_gradient)(x)
+        return _forward_mode_gradient(self.value, self.value_and_gradient)(x)
 
     def simulate(self, theta, values, snapshots=None):
         """A forward run at one slope for plotting (its own plan, to the layer's stop)."""
@@ -208,11 +208,14 @@ class Misfit:
                            courant=self.campaign.courant, stepping=self.campaign.stepping)
 
 
-def _forward_mode_gradient(value_and_gradient):
-    """The function x -> value, with a custom VJP taking the gradient from value_and_gradient."""
+def _forward_mode_gradient(value, value_and_gradient):
+    """The function ``value``, with a custom VJP taking the gradient from value_and_gradient.
+
+    Evaluated without a derivative (the line search's trial points), it runs ``value`` alone.
+    """
     @jax.custom_vjp
     def f(x):
-        return value_and_gradient(x)[0]
+        return value(x)
 
     def backward(grad, cotangent):
         return (cotangent * grad,)
