@@ -1,4 +1,12 @@
-"""Strict numerics for every test: float64, and rank promotion raises (as in diffrax's tests)."""
+"""Strict numerics for every test: float64, and rank promotion raises (as in diffrax's tests).
+
+The suite's time goes mostly into XLA compilation, and many tests compile the same programs (a
+campaign's misfit, the figures' runs, the notebooks' and command-line subprocesses), so compiled
+programs are kept in JAX's persistent compilation cache inside pytest's own cache folder
+(``.pytest_cache``): identical programs compile once per checkout, whichever process asks.
+"""
+
+import os
 
 import jax
 import numpy as np
@@ -6,6 +14,12 @@ import pytest
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+def pytest_configure(config):
+    cache = str(config.cache.mkdir("jax-compilation-cache"))
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = cache  # for the subprocesses too
+    jax.config.update("jax_compilation_cache_dir", cache)
 
 
 @pytest.fixture
