@@ -45,16 +45,16 @@ def write_json(path, record):
     atomic_write(path, dump)
 
 
-def uncertainty(misfit, values):
-    """(standard errors, correlation, null direction or None, J) at ``values`` (physical)."""
-    J = np.asarray(misfit.jacobian_physical(jnp.asarray(values))[1])
+def uncertainty(J):
+    """(standard errors, correlation, null direction or None) from the Jacobian J of the weighted
+    residuals with respect to the physical parameters (Gauss-Newton: covariance (J^T J)^-1)."""
     JTJ = J.T @ J
     w, V = np.linalg.eigh(JTJ)
     if w.min() <= 1e-12 * max(w.max(), 1e-300):
-        return None, None, V[:, 0].tolist(), J
+        return None, None, V[:, 0].tolist()
     cov = np.linalg.inv(JTJ)
     se = np.sqrt(np.diag(cov))
-    return se, cov / np.outer(se, se), None, J
+    return se, cov / np.outer(se, se), None
 
 
 def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_every=1,
@@ -72,6 +72,9 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
     x0 = misfit.to_unconstrained(p0)
 
     opt = optax.lbfgs()
+    # residuals and their Jacobian (one compiled program for every slope): the initial gradient,
+    # the final misfit and the uncertainty
+    linearised = jax.jit(misfit.jacobian_physical)
 
     @jax.jit
     def step(x, state):
@@ -84,7 +87,7 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
 
     log(f"jaxflow calibrate: {campaign.path}: {len(campaign.dataset.slopes)} slopes, "
         f"{campaign.dataset.n_observations} observations, free {', '.join(names)}; compiling ...")
-    r0, J0 = (np.asarray(a) for a in misfit.jacobian_physical(jnp.asarray(p0)))
+    r0, J0 = (np.asarray(a) for a in linearised(jnp.asarray(p0)))
     f0, g0 = r0 @ r0, 2.0 * J0.T @ r0  # the misfit and its gradient in physical units
     initial = {"parameters": dict(zip(names, p0.tolist(), strict=True)), "misfit": float(f0),
                "gradient": dict(zip(names, g0.tolist(), strict=True))}
@@ -132,8 +135,9 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
         previous = value
 
     p = np.asarray(misfit.to_physical(x)) if history else p0
-    final = float(misfit.value_physical(jnp.asarray(p)))
-    se, corr, null, J = uncertainty(misfit, p)
+    r, J = (np.asarray(a) for a in linearised(jnp.asarray(p)))
+    final = float(r @ r)
+    se, corr, null = uncertainty(J)
     n_obs = int(J.shape[0])
     dof = max(n_obs - len(names), 1)
     record = {

@@ -276,26 +276,27 @@ def _run(scene, tangents, plan):
         dstate, dout = (None, None) if dots is None else dots
         return (X_end, state, dstate, i + 1), (out, dout)
 
-    def lean_block(carry, where):
-        """K steps keeping only the last profile; redone by :func:`full_block` if it stopped."""
-        X, state, dstate, i = carry
-        X_end = jax.lax.scan(lambda X, _: (body(X, _)[0], None), X, None, length=K)[0]
-
-        def quiet(carry, where):
-            (new, out), dots = along(observe_end, (state, X_end[0], scene),
-                                     None if tangents is None else (dstate, X_end[1:], dscene[0]))
-            dnew, dout = (None, None) if dots is None else dots
-            return (X_end, new, dnew, i + 1), (out, dout)
-        stopped = (state[0] > 0.0) & (jnp.max(X_end[0]) <= 0.0)
-        return jax.lax.cond(stopped, full_block, quiet, carry, where)
+    def quiet_block(carry, where, X_end):
+        """A block without a snapshot, a record inside it or the stop: its last profile alone."""
+        _, state, dstate, i = carry
+        (state, out), dots = along(observe_end, (state, X_end[0], scene),
+                                   None if tangents is None else (dstate, X_end[1:], dscene[0]))
+        dstate, dout = (None, None) if dots is None else dots
+        return (X_end, state, dstate, i + 1), (out, dout)
 
     @jax.checkpoint
     def run_block(carry, where, snapshot):
         """One block of K steps: the observables of every step are formed only where needed (b
-        recorded within the block, a snapshot, the stop); otherwise only the last profile is."""
+        recorded within the block, a snapshot, the stop). Otherwise the steps keep only the last
+        profile; a block where the layer turns out to have stopped is run again in full."""
         if every < K:
             return full_block(carry, where)
-        return jax.lax.cond(snapshot, full_block, lean_block, carry, where)
+        X, state = carry[:2]
+        X_end = jax.lax.cond(snapshot, lambda X: X, lambda X: jax.lax.scan(
+            lambda X, _: (body(X, _)[0], None), X, None, length=K)[0], X)
+        stopped = (state[0] > 0.0) & (jnp.max(X_end[0]) <= 0.0)
+        return jax.lax.cond(snapshot | stopped, lambda carry, where, _: full_block(carry, where),
+                            quiet_block, carry, where, X_end)
 
     def skip_block(carry, where, snapshot):
         """A block after the stop: U = 0, so b = h and the profiles are 0 (b = h for any C0)."""
