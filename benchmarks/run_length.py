@@ -10,7 +10,8 @@
    stop) against ``economical=False`` (every slope run to the stopping bound at the box corner, b at
    every step, no skip).
 3. Whole calibrations (``jaxflow.calibrate.calibrate``) of the quick-start and Table 1 campaigns,
-   both ways: wall time, and the fitted parameters (which must agree).
+   both ways, each in a fresh process: wall time (compilation included), and the fitted
+   parameters (which must agree).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import dataclasses
 import json
 import pathlib
 import platform
+import subprocess
 import sys
 
 import jax
@@ -26,7 +28,7 @@ import numpy as np
 
 import jaxflow as jf
 from jaxflow.bench import interleaved
-from jaxflow.calibrate import calibrate, load_campaign
+from jaxflow.calibrate import load_campaign
 from jaxflow.calibrate.model import Misfit
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -75,14 +77,22 @@ def misfits(name):
     return out
 
 
+CALIBRATE = """
+import json, sys
+from jaxflow.calibrate import calibrate, load_campaign
+record = calibrate(load_campaign(sys.argv[1]), log=lambda msg: None, economical=sys.argv[2] == "1")
+print(json.dumps({k: record[k] for k in ("wall_time_s", "steps", "parameters", "misfit")}))
+"""
+
+
 def calibrations(name):
-    campaign = load_campaign(ROOT / "calibration" / name)
+    """Each calibration in a fresh process, as a user runs it (nothing compiled beforehand)."""
     out = {}
     for economical in (True, False):
-        record = calibrate(campaign, log=lambda msg: None, economical=economical)
-        out["economical" if economical else "full"] = {
-            "wall_time_s": record["wall_time_s"], "steps": record["steps"],
-            "parameters": record["parameters"], "misfit": record["misfit"]}
+        run = subprocess.run([sys.executable, "-c", CALIBRATE, str(ROOT / "calibration" / name),
+                              "1" if economical else "0"],
+                             check=True, capture_output=True, text=True)
+        out["economical" if economical else "full"] = json.loads(run.stdout)
     out["saving"] = 1.0 - out["economical"]["wall_time_s"] / out["full"]["wall_time_s"]
     return out
 
@@ -158,8 +168,11 @@ def report(r):
               "which no residual uses. They differ only by round-off, so their values agree to "
               "~1e-15; the optimiser's path is sensitive to such differences (it may take a "
               "different number of steps), and the fitted parameters then agree within their "
-              "uncertainties rather than to round-off. A whole calibration also pays its "
-              "compilation (about 10 s) either way, which the per-evaluation times above exclude.",
+              "uncertainties rather than to round-off. Each whole calibration runs in a fresh "
+              "process and its wall time includes compilation, which the per-evaluation times "
+              "above exclude; for these small campaigns compilation is most of it, and the "
+              "economical programs (blocks that keep only their last profile, besides the full "
+              "ones, and the skip after the stop) take longer to compile.",
               ""]
     return "\n".join(lines)
 
