@@ -53,11 +53,10 @@ def interface_position_eq32(U, h, C0):
     return jnp.where(jnp.any(U > 0.0), b, h)
 
 
-def _ramp(x):
-    """C^1 step from 0 at x <= 1 to 1 at x >= 4 in the variable sqrt(x) (smoothstep)."""
-    above = x > 1.0
-    s = jnp.clip(jnp.sqrt(jnp.where(above, x, 1.0)) - 1.0, 0.0, 1.0)
-    return jnp.where(above, s * s * (3.0 - 2.0 * s), 0.0)
+def _ramp(r):
+    """C^1 step from 0 at r <= 1 to 1 at r >= 2 (smoothstep), r = sqrt(U / threshold) >= 0."""
+    s = jnp.clip(r - 1.0, 0.0, 1.0)
+    return s * s * (3.0 - 2.0 * s)
 
 
 def resolved_curvature(C0, shear, dz):
@@ -111,12 +110,13 @@ def interface_positions(U, h, C0):
     """
     nz = U.shape[-1]
     dz = h / nz
-    threshold = 0.5 * C0 * dz**2
+    x = U / (0.5 * C0 * dz**2)  # U / threshold
+    r = safe_sqrt(x)  # the distance sqrt(2 U / C0) to the interface on the parabola, in cells
     Z = (jnp.arange(nz, dtype=U.dtype) + 0.5) * dz
-    psi = _ramp(U / threshold)
+    psi = _ramp(r)
     w = jnp.diff(psi, prepend=0.0, axis=-1)
-    b_j = Z[None, :] - safe_sqrt(2.0 * U / C0)
-    x = jnp.clip(U / threshold, 0.0, 1.0)
+    b_j = Z[None, :] - dz * r
+    x = jnp.clip(x, 0.0, 1.0)
     terms = jnp.stack([w * b_j, 1.0 - x * x * (3.0 - 2.0 * x)], axis=-1)
     sums = jnp.einsum("kjm,j->km", terms, jnp.ones(nz, U.dtype))
     b = sums[:, 0] + (1.0 - psi[:, -1]) * h
