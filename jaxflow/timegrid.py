@@ -38,12 +38,12 @@ BLOCK_CELLS = 2**20  # at most this many values of the block's profiles (8 MiB i
 
 #: Named accuracy presets, from the measured speed/accuracy front of docs/speed_accuracy.md
 #: (theta = 22 deg, nu = 5e-5: rms error of b over [0, 0.9 t_stop], relative error of t_stop,
-#: wall time on 2 CPU cores): fast 2.2e-4 m, 1.1e-3, 0.34 ms (quick calibrations); default
-#: 4.8e-6 m, 3.6e-5, 12 ms; fine 6.5e-7 m, 2.3e-6, 0.43 s (final figures). Implicit steps
+#: wall time on 2 CPU cores): fast 1.7e-4 m, 3.6e-4, 0.7 ms (quick calibrations); default
+#: 4.8e-6 m, 3.6e-5, 11 ms; fine 6.5e-7 m, 2.3e-6, 0.39 s (final figures). Implicit steps
 #: dominate at none of these targets (the report says where they come close), so no preset uses
-#: them.
+#: them. default keeps b at every step (b every 10 steps costs 40% less for 6.4e-6 m).
 PRESETS = {
-    "fast": dict(nz=25, courant=0.9, stepping="explicit", dtype="float64", record_every=10),
+    "fast": dict(nz=25, courant=0.25, stepping="explicit", dtype="float64", record_every=1),
     "default": dict(nz=200, courant=0.9, stepping="explicit", dtype="float64", record_every=1),
     "fine": dict(nz=800, courant=0.9, stepping="explicit", dtype="float64", record_every=10),
 }
