@@ -186,13 +186,19 @@ def campaign_edit(draw):
     return path.name, draw(mutated(text.encode(), toml=True))
 
 
-@fuzz_settings(LOADER_EXAMPLES)
-@given(campaign_edit())
-def test_campaign_loader_survives_mutated_files(edit):
-    name, contents = edit
+@contextlib.contextmanager
+def written(name, contents):
+    """A mutated campaign written as ``name`` in a temporary folder; yields its path."""
     with tempfile.TemporaryDirectory() as tmp:
         path = pathlib.Path(tmp) / name
         path.write_bytes(contents)
+        yield path
+
+
+@fuzz_settings(LOADER_EXAMPLES)
+@given(campaign_edit())
+def test_campaign_loader_survives_mutated_files(edit):
+    with written(*edit) as path:
         assert_one_line_value_error_or_success(load_campaign, path, path)
 
 
@@ -202,10 +208,7 @@ def test_the_mutations_reach_past_the_first_check():
     @fuzz_settings(150)
     @given(campaign_edit())
     def collect(edit):
-        name, contents = edit
-        with tempfile.TemporaryDirectory() as tmp:
-            path = pathlib.Path(tmp) / name
-            path.write_bytes(contents)
+        with written(*edit) as path:
             try:
                 load_campaign(path)
                 outcomes.add("loaded")

@@ -113,13 +113,13 @@ def explicit_step(nz, dt):
 
     def step(X, scene, aux, tangents=None):
         dz, depth = aux
-        ghost = jnp.concatenate([-X[:, :1], X, X[:, -1:]], axis=1)
-        G = jnp.diff(ghost, axis=1) / dz
         if tangents is None:
             U = X[0]
             ghost = jnp.concatenate([-U[:1], U, U[-1:]])
             phi = scene.rheology.flux(jnp.diff(ghost) / dz, depth, scene)
             return (U + dt * (jnp.diff(phi) / dz - scene.source_term))[None]
+        ghost = jnp.concatenate([-X[:, :1], X, X[:, -1:]], axis=1)
+        G = jnp.diff(ghost, axis=1) / dz
 
         def flux_and_source(G0, scene):
             return scene.rheology.flux(G0, depth, scene), scene.source_term
@@ -300,12 +300,12 @@ def _run(scene, tangents, plan):
 
     def skip_block(carry, where, snapshot):
         """A block after the stop: U = 0, so b = h and the profiles are 0 (b = h for any C0)."""
-        V, state, dstate, i = carry
+        X, state, dstate, i = carry
         out = (jnp.full(K // every, scene.h, dtype), jnp.zeros((n_write, nz), dtype),
                jnp.ones((), dtype))
         dout = None if tangents is None else jax.tree_util.tree_map(
-            lambda x: jnp.zeros((V.shape[0] - 1, *x.shape), dtype), out)
-        return (V, state, dstate, i + 1), (out, dout)
+            lambda x: jnp.zeros((X.shape[0] - 1, *x.shape), dtype), out)
+        return (X, state, dstate, i + 1), (out, dout)
 
     def block(carry, xs):
         carry, buf, dbuf = carry
