@@ -11,16 +11,12 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from jaxflow._numerics import safe_sqrt
+
 
 def cell_centres(h, nz, dtype=None):
     """Z_j = (j - 1/2) h / nz [m], j = 1..nz."""
     return (jnp.arange(nz, dtype=dtype) + 0.5) * (h / nz)
-
-
-def safe_sqrt(x):
-    """sqrt with a finite (zero) derivative at 0: the double-where pattern."""
-    positive = x > 0.0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
 
 
 def interface_first_moving_cell(U, h):

@@ -7,24 +7,60 @@ Every member answers the same three questions, so that a scheme never branches o
   g cos(theta) (h - Z), section 4.5).
 * ``viscosity_bound(scene)``: an upper bound of the kinematic viscosity nu [m^2/s] over the whole
   run, used for the explicit time step (CFL condition, eq. 30). It must not depend on the solution.
-* ``interface_curvature(scene, depth)``: C0 [1/(m s)] of eq. (32), the curvature of U at an
-  interface lying ``depth`` [m] below the free surface: d/dZ (nu dU/dZ) = S there and dU/dZ = 0
-  (eq. 7), so C0 = S / nu(interface).
+* ``interface_curvature(scene, depth, S)``: C0 [1/(m s)] of eq. (32), the curvature of U at an
+  interface lying ``depth`` [m] below the free surface where the source is ``S`` [m/s^2]:
+  d/dZ (nu dU/dZ) = S there and dU/dZ = 0 (eq. 7), so C0 = S / nu(interface).
+
+and declares its ``parameters`` (:class:`jaxflow.parameters.Parameter`) and whether it is
+``inviscid`` (then the exact solution of :mod:`jaxflow.analytic` applies and no flux is computed).
 """
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import jax.numpy as jnp
 
+from jaxflow._numerics import safe_sqrt
 from jaxflow._pytree import pytree_dataclass
-from jaxflow.observables import safe_sqrt
+from jaxflow.parameters import Parameter
+
+
+class Rheology:
+    """Abstract member of the rheology family (see the module doc for the contract)."""
+
+    name: ClassVar[str] = "rheology"
+    parameters: ClassVar[tuple] = ()
+
+    @property
+    def inviscid(self):
+        return False
+
+    def flux(self, dUdZ, depth, scene):
+        raise NotImplementedError
+
+    def viscosity_bound(self, scene):
+        raise NotImplementedError
+
+    def interface_curvature(self, scene, depth, S):
+        raise NotImplementedError
+
+    def describe(self) -> dict:
+        out = {"kind": self.name}
+        for p in self.parameters:
+            out[p.name] = p.to_file(getattr(self, p.field))
+        return out
 
 
 @pytree_dataclass
-class Inviscid:
+class Inviscid(Rheology):
     """nu = 0: the model (12)-(13), solved exactly by :mod:`jaxflow.analytic`."""
 
     name = "inviscid"
+
+    @property
+    def inviscid(self):
+        return True
 
     def flux(self, dUdZ, depth, scene):
         return 0.0 * dUdZ
@@ -34,12 +70,22 @@ class Inviscid:
 
 
 @pytree_dataclass
-class ConstantViscosity:
+class ConstantViscosity(Rheology):
     """A constant kinematic viscosity nu [m^2/s] (sections 4.2-4.4); paper value 5e-5."""
 
     nu: float = 5e-5
 
     name = "constant"
+    parameters = (Parameter("nu", "nu", "m^2/s", 5e-5, (0.0, 1.0), "kinematic viscosity",
+                            log=True),)
+
+    @property
+    def inviscid(self):
+        """nu = 0 given as a constant viscosity is inviscid (only a concrete 0 counts)."""
+        try:
+            return float(self.nu) == 0.0
+        except Exception:  # a tracer: a viscous run was asked for
+            return False
 
     def flux(self, dUdZ, depth, scene):
         return self.nu * dUdZ
@@ -47,12 +93,12 @@ class ConstantViscosity:
     def viscosity_bound(self, scene):
         return self.nu
 
-    def interface_curvature(self, scene, depth):
-        return scene.source_term / self.nu
+    def interface_curvature(self, scene, depth, S):
+        return S / self.nu
 
 
 @pytree_dataclass
-class MuI:
+class MuI(Rheology):
     """The mu(I) law of section 4.5 as a pressure- and rate-dependent viscosity.
 
     mu(I) = mu_s + (mu2 - mu_s) I / (I + I0) (eq. 42), I = d |dU/dZ| / sqrt(phi p) (eqs. 40, 44),
@@ -80,6 +126,16 @@ class MuI:
     phi: float = 0.62
 
     name = "mu-i"
+    parameters = (
+        Parameter("mu2_deg", "mu2", "deg", 28.0, (0.0, 90.0),
+                  "friction angle at large I, arctan(mu2) (eq. 42); must exceed delta",
+                  low_open=True, high_open=True, degrees=True),
+        Parameter("I0", "I0", "1", 0.279, (0.0, 10.0), "inertial number scale (eq. 42)",
+                  low_open=True),
+        Parameter("d", "d", "m", 7e-4, (0.0, 1.0), "grain diameter (eq. 40)", low_open=True),
+        Parameter("phi", "phi", "1", 0.62, (0.0, 1.0), "volume fraction (eq. 40)",
+                  low_open=True),
+    )
 
     def _pressure(self, depth, scene):
         return scene.g * jnp.cos(scene.theta) * jnp.maximum(depth, 0.0)
@@ -99,7 +155,7 @@ class MuI:
     def viscosity_bound(self, scene):
         return self.zero_shear_viscosity(scene.h, scene)
 
-    def interface_curvature(self, scene, depth):
+    def interface_curvature(self, scene, depth, S):
         depth = jnp.maximum(depth, scene.h / 1000.0)
-        return scene.source_term / self.zero_shear_viscosity(depth, scene)
+        return S / self.zero_shear_viscosity(depth, scene)
 

@@ -20,7 +20,8 @@ from jaxflow.profiles import (
     LinearProfile,
     surface_velocity,
 )
-from jaxflow.rheology import ConstantViscosity, Inviscid, MuI
+from jaxflow.rheology import ConstantViscosity, MuI, Rheology
+from jaxflow.sources import Friction, Source, Tabulated
 
 GRAVITY = 9.81  # m/s^2, the value used in the paper
 
@@ -46,7 +47,8 @@ class Scene:
     profile: initial velocity profile (:mod:`jaxflow.profiles`);
     rheology: :class:`~jaxflow.rheology.Inviscid`, :class:`~jaxflow.rheology.ConstantViscosity` or
     :class:`~jaxflow.rheology.MuI`; theta > delta is allowed (S < 0: no static layer, eq. 11);
-    g: gravitational acceleration [m/s^2].
+    g: gravitational acceleration [m/s^2]; source: S(t, Z) (:mod:`jaxflow.sources`), eq. (14) by
+    default (:class:`~jaxflow.sources.Friction`).
     """
 
     theta: float
@@ -56,6 +58,7 @@ class Scene:
     profile: object = dataclasses.field(default_factory=LinearProfile)
     rheology: object = dataclasses.field(default_factory=ConstantViscosity)
     g: float = GRAVITY
+    source: object = dataclasses.field(default_factory=Friction)
 
     @classmethod
     def from_degrees(cls, theta_deg=DEFAULTS["theta_deg"], delta_deg=DEFAULTS["delta_deg"],
@@ -68,8 +71,18 @@ class Scene:
 
     @property
     def source_term(self):
-        """S [m/s^2], eq. (14)."""
+        """S [m/s^2] of eq. (14), the simple-shear value (whatever ``source`` adds to it)."""
         return source_term(self.theta, self.delta, self.g)
+
+    def source_at(self, t, Z):
+        """S(t, Z) [m/s^2] of the scene's source at times t [s] and heights Z [m]."""
+        return self.source.value(self, t, Z)
+
+    @property
+    def constant_source(self):
+        """True when S is eq. (14)'s constant (simple shear)."""
+        return not (self.source.time_dependent or self.source.depth_dependent) and all(
+            isinstance(m, Friction) for m in self.source.terms())
 
     @property
     def mu_s(self):
@@ -97,6 +110,7 @@ class Scene:
             "rheology": {"kind": self.rheology.name, **_numbers(self.rheology)},
             "mu_s": float(self.mu_s),
             "source_term": float(self.source_term),
+            "source": self.source.describe(),
         }
         if isinstance(self.rheology, MuI):
             out["rheology"]["mu2_deg"] = math.degrees(math.atan(float(self.rheology.mu2)))
@@ -134,6 +148,17 @@ def validate(scene: Scene) -> Scene:
         raise ValueError(f"the {scene.profile.name} initial profile overflows: U0(h) = "
                          f"{float(u_top)} m/s for h = {float(scene.h):g} m; reduce h or its "
                          "coefficients")
+    if not isinstance(scene.source, Source):
+        raise ValueError(f"source = {scene.source!r} is not a jaxflow source (jaxflow.sources)")
+    for m in scene.source.terms():
+        for p in m.parameters:
+            value = getattr(m, p.field)
+            if validation.is_concrete(value):
+                p.check(p.to_file(value))
+        if isinstance(m, Tabulated):
+            _check_series(m)
+    if not isinstance(scene.rheology, Rheology):
+        raise ValueError(f"rheology = {scene.rheology!r} is not a jaxflow rheology")
     if isinstance(scene.rheology, ConstantViscosity):
         check("nu", scene.rheology.nu, 0.0, unit="m^2/s")
     elif isinstance(scene.rheology, MuI):
@@ -146,9 +171,33 @@ def validate(scene: Scene) -> Scene:
         check("I0", r.I0, 0.0, low_open=True)
         check("d", r.d, 0.0, low_open=True, unit="m")
         check("phi", r.phi, 0.0, 1.0, low_open=True)
-    elif not isinstance(scene.rheology, Inviscid):
-        raise ValueError(f"rheology = {scene.rheology!r} is not a jaxflow rheology")
     return scene
+
+
+def _check_series(m):
+    """A tabulated source: finite values at strictly increasing times >= 0."""
+    import numpy as np
+
+    if not (validation.is_concrete(m.times) and validation.is_concrete(m.values)):
+        return
+    t, v = np.asarray(m.times, dtype=float), np.asarray(m.values, dtype=float)
+    if t.ndim != 1 or t.shape != v.shape or t.size == 0:
+        raise ValueError(f"tabulated source: times and values must be two series of the same "
+                         f"length >= 1; got shapes {t.shape} and {v.shape}")
+    if m.quantity not in ("S", "dhdx"):
+        raise ValueError(f"tabulated source: quantity = {m.quantity!r} is not one of: S, dhdx")
+    for name, x in (("time", t), ("value", v)):
+        bad = np.flatnonzero(~np.isfinite(x))
+        if bad.size:
+            raise ValueError(f"tabulated source: {name} {bad[0] + 1} = {x[bad[0]]} is not finite")
+    if t[0] < 0.0:
+        raise ValueError(f"tabulated source: time 1 = {t[0]:g} s is out of range; valid range "
+                         "[0, inf) s")
+    steps = np.flatnonzero(np.diff(t) <= 0.0)
+    if steps.size:
+        k = steps[0] + 1
+        raise ValueError(f"tabulated source: time {k + 1} = {t[k]:g} s does not increase "
+                         f"(previous {t[k - 1]:g} s)")
 
 
 def _degrees(angle):
