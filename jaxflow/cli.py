@@ -17,6 +17,7 @@ import tempfile
 import time
 
 from jaxflow._files import staged
+from jaxflow.sources import OPTIONAL_TERMS
 
 PROFILE_CHOICES = ("linear", "exponential", "bagnold")
 RHEOLOGY_CHOICES = ("inviscid", "constant", "mu-i")
@@ -96,6 +97,14 @@ def build_parser():
                    help="record b every this many steps (preset: 1)")
     s.add_argument("--interface", choices=("continuous", "eq32", "eq31"), default="continuous",
                    help="reconstruction of b from U (continuous: differentiable form of eq. 32)")
+    for term in OPTIONAL_TERMS:  # the source terms beyond eq. (14), from their metadata
+        for p in term.parameters:
+            s.add_argument(p.flag, type=float, default=p.default, metavar=p.name.upper(),
+                           help=f"{p.help} [{p.unit}] ({p.default:g})")
+    s.add_argument("--source-file", metavar="PATH",
+                   help="a measured S(t): CSV with header t,S (s, m/s^2), linear between its "
+                        "points and held after the last; it replaces eq. (14) (side walls still "
+                        "add)")
     s.add_argument("--json", metavar="PATH", help="write the results as JSON")
     s.add_argument("--plot", metavar="PATH", help="write b(t) and U(Z) as a PNG")
     s.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -131,7 +140,27 @@ def scene_from_args(args):
     rheology = {"inviscid": jf.Inviscid, "constant": lambda: jf.ConstantViscosity(args.nu),
                 "mu-i": lambda: jf.MuI(mu2=math.tan(math.radians(args.mu2_deg)))}[args.rheology]()
     return jf.Scene.from_degrees(args.theta, args.delta, h=args.h, b0=args.b0, profile=profile,
-                                 rheology=rheology)
+                                 rheology=rheology, source=source_from_args(args))
+
+
+def source_from_args(args):
+    """eq. (14), or the --source-file series, plus every optional term given a non-default
+    value (a front of amplitude 0, walls of friction 0 add nothing and are left out)."""
+    from jaxflow import sources
+
+    if args.source_file:
+        from jaxflow.calibrate.data import read_two_columns
+
+        t, S = read_two_columns(args.source_file, ("t", "S"), ((0.0, 1e4), (-1e3, 1e3)))
+        source = sources.Tabulated(times=t, values=S, quantity="S")
+    else:
+        source = sources.Friction()
+    for term in OPTIONAL_TERMS:
+        values = {p.field: p.check(getattr(args, p.name)) for p in term.parameters}
+        first = term.parameters[0]
+        if values[first.field] != first.default:
+            source = source + term(**values)
+    return source
 
 
 def run_simulate(args, log):
@@ -157,7 +186,8 @@ def run_simulate(args, log):
     log(f"jaxflow: done in {wall:.3g} s (including compilation); t_stop = "
         + (f"{t_stop:.4g} s" if math.isfinite(t_stop) else "not stopped") +
         f", b_min = {float(sol.b_min):.4g} m at t_c = {float(sol.t_c):.4g} s")
-    record = {"scheme": sol.scheme, "scene": scene.to_dict(), **sol.to_dict(), "wall_time_s": wall}
+    record = {"scheme": sol.scheme, "scene": scene.to_dict(), **sol.to_dict(),
+              "source": scene.source.describe(), "wall_time_s": wall}
     record["units"] = {"t": "s", "b": "m", "Z": "m", "U": "m/s", "t_stop": "s", "t_c": "s",
                        "b_min": "m", "angles": "deg", "nu": "m^2/s", "wall_time_s": "s"}
     pending = []

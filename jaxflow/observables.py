@@ -90,7 +90,7 @@ def interface_position(U, h, C0):
 
 
 def interface_positions(U, h, C0):
-    """:func:`interface_position` of every row of U, shape (K, nz) [m].
+    """:func:`interface_position` of every row of U, shape (K, nz) [m]; C0 a scalar or (K,).
 
     The resting floor: U >= 0 increases with Z, so the interface lies above the cells at rest.
     Counting a cell as at rest with weight 1 - s(U_j / threshold), s a C^1 smoothstep from 0 to 1
@@ -106,7 +106,7 @@ def interface_positions(U, h, C0):
     """
     nz = U.shape[-1]
     dz = h / nz
-    x = U / (0.5 * C0 * dz**2)  # U / threshold
+    x = U / (0.5 * jnp.reshape(C0, (-1, 1)) * dz**2)  # U / threshold; one C0, or one per row
     r = safe_sqrt(x)  # the distance sqrt(2 U / C0) to the interface on the parabola, in cells
     Z = (jnp.arange(nz, dtype=U.dtype) + 0.5) * dz
     psi = _ramp(r)
@@ -125,11 +125,11 @@ INTERFACES = {
     "eq32": interface_position_eq32,
     "eq31": lambda U, h, C0: interface_first_moving_cell(U, h),
 }
-#: The same reconstructions applied to every row of a (K, nz) block of profiles.
+#: The same reconstructions applied to every row of a (K, nz) block of profiles, C0 of shape (K,).
 BATCHED_INTERFACES = {
     "continuous": interface_positions,
-    "eq32": jax.vmap(interface_position_eq32, (0, None, None)),
-    "eq31": jax.vmap(INTERFACES["eq31"], (0, None, None)),
+    "eq32": jax.vmap(interface_position_eq32, (0, None, 0)),
+    "eq31": jax.vmap(INTERFACES["eq31"], (0, None, 0)),
 }
 
 

@@ -18,7 +18,9 @@ class Parameter:
     attribute of the member that holds it; unit: in files (the field may hold another form, see
     ``degrees``); default: file units; bounds: the valid range (file units); help: one line;
     log: fitted in log space (spans decades); degrees: the file value is an angle in degrees whose
-    tangent the field holds (``mu2_deg`` -> ``MuI.mu2``)."""
+    tangent the field holds (``mu2_deg`` -> ``MuI.mu2``); worst: the end of a fitted range
+    ("low" or "high") where a run needs the most steps (the smallest CFL step or the longest run),
+    at which a calibration plans its largest time grid."""
 
     name: str
     field: str
@@ -30,6 +32,7 @@ class Parameter:
     high_open: bool = False
     log: bool = False
     degrees: bool = False
+    worst: str = "high"
 
     def to_field(self, value):
         """File units -> the member's field (traceable)."""

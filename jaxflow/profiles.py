@@ -13,8 +13,25 @@ import jax.numpy as jnp
 from jaxflow._pytree import pytree_dataclass
 
 
+class Profile:
+    """Abstract initial profile: ``velocity(Z, b0, h)`` [m/s], ``inverse(u, b0, h)`` [m] (U^0 on
+    [b0, h] inverted, for the exact solution), ``interface_shear(b0, h)`` [1/s] (dU^0/dZ just
+    above b0, which caps the curvature of eq. (32) for an unresolved parabola)."""
+
+    name = "profile"
+
+    def velocity(self, Z, b0, h):
+        raise NotImplementedError
+
+    def inverse(self, u, b0, h):
+        raise NotImplementedError
+
+    def interface_shear(self, b0, h):
+        raise NotImplementedError
+
+
 @pytree_dataclass
-class LinearProfile:
+class LinearProfile(Profile):
     """U^0(Z) = alpha1 (Z - b0) on (b0, h) (section 3.2, profile 1).
 
     alpha1: shear rate [1/s]; paper value 70.
@@ -37,7 +54,7 @@ class LinearProfile:
 
 
 @pytree_dataclass
-class ExponentialProfile:
+class ExponentialProfile(Profile):
     """U^0(Z) = alpha2 (exp(beta Z) - exp(beta b0)) on (b0, h) (section 3.2, profile 2).
 
     alpha2: velocity scale [m/s], paper value 0.1; beta: inverse length [1/m], paper value 130.
@@ -60,7 +77,7 @@ class ExponentialProfile:
 
 
 @pytree_dataclass
-class BagnoldProfile:
+class BagnoldProfile(Profile):
     """U^0(Z) = alpha3 ((h - b0)^{3/2} - (h - Z)^{3/2}) on (b0, h) (section 3.2, profile 3).
 
     alpha3: coefficient [m^{-1/2} s^{-1}]; paper value 545.

@@ -131,10 +131,10 @@ class MuI(Rheology):
                   "friction angle at large I, arctan(mu2) (eq. 42); must exceed delta",
                   low_open=True, high_open=True, degrees=True),
         Parameter("I0", "I0", "1", 0.279, (0.0, 10.0), "inertial number scale (eq. 42)",
-                  low_open=True),
+                  low_open=True, worst="low"),
         Parameter("d", "d", "m", 7e-4, (0.0, 1.0), "grain diameter (eq. 40)", low_open=True),
         Parameter("phi", "phi", "1", 0.62, (0.0, 1.0), "volume fraction (eq. 40)",
-                  low_open=True),
+                  low_open=True, worst="low"),
     )
 
     def _pressure(self, depth, scene):
@@ -159,3 +159,7 @@ class MuI(Rheology):
         depth = jnp.maximum(depth, scene.h / 1000.0)
         return S / self.zero_shear_viscosity(depth, scene)
 
+
+
+#: The members by the name used in files and on the command line.
+RHEOLOGIES = {cls.name: cls for cls in (Inviscid, ConstantViscosity, MuI)}

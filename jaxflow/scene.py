@@ -14,12 +14,7 @@ import jax.numpy as jnp
 
 from jaxflow import validation
 from jaxflow._pytree import pytree_dataclass
-from jaxflow.profiles import (
-    BagnoldProfile,
-    ExponentialProfile,
-    LinearProfile,
-    surface_velocity,
-)
+from jaxflow.profiles import LinearProfile, Profile, surface_velocity
 from jaxflow.rheology import ConstantViscosity, MuI, Rheology
 from jaxflow.sources import Friction, Source, Tabulated
 
@@ -139,7 +134,7 @@ def validate(scene: Scene) -> Scene:
     h = check("h", scene.h, 0.0, low_open=True, unit="m")
     check("b0", scene.b0, 0.0, h if h is not None else math.inf, high_open=True, unit="m")
     check("g", scene.g, 0.0, low_open=True, unit="m/s^2")
-    if not isinstance(scene.profile, (LinearProfile, ExponentialProfile, BagnoldProfile)):
+    if not isinstance(scene.profile, Profile):
         raise ValueError(f"profile = {scene.profile!r} is not a jaxflow profile")
     for f in dataclasses.fields(scene.profile):
         check(f.name, getattr(scene.profile, f.name), 0.0, low_open=True)

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
+import numpy as np
 
-from jaxflow import timegrid
+from jaxflow import timegrid, validation
 from jaxflow.scene import validate
 from jaxflow.schemes import SOLVERS
 
@@ -32,7 +34,29 @@ def simulate(scene, *, plan=None, **settings):
     else:
         validate(scene)
         timegrid.check_plan(scene, plan)
-    return SOLVERS[plan.scheme](scene, plan)
+    solution = SOLVERS[plan.scheme](scene, plan)
+    if plan.sample_times and solution.sample_b is None:  # schemes that record b at every step
+        t, b = np.asarray(solution.t), np.asarray(solution.b)
+        solution = dataclasses.replace(
+            solution, sample_times=np.asarray(plan.sample_times),
+            sample_b=np.interp(plan.sample_times, t, b))
+    _check_courant(solution)
+    return solution
+
+
+def _check_courant(solution):
+    """Refuse, eagerly, an explicit run whose plan was too short for its parameters."""
+    plan = solution.plan
+    if plan.scheme != "projection" or plan.stepping != "explicit":
+        return
+    if not validation.is_concrete(solution.courant):
+        return
+    courant = float(np.max(np.asarray(solution.courant)))
+    if courant > 1.0 + 1e-9:
+        raise ValueError(
+            f"courant = {courant:.4g} is out of range; valid range (0, 1]: the plan (made for "
+            f"n_steps = {plan.n_steps}) is too short for this scene's viscosity; plan again with "
+            "jaxflow.plan(scene), or plan for the scene with the largest viscosity")
 
 
 _TRACED = ("simulate() needs concrete parameters to plan its time grid; under jax.grad/jit build "
@@ -51,7 +75,6 @@ def simulate_batch(scenes, plan, *, devices=None):
     leaves have a leading batch axis. Under ``vmap`` every scene runs the whole plan (the skip of
     the blocks after the stop becomes a select), so a batch costs n_steps per scene.
     """
-    import numpy as np
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     scenes = list(scenes)
@@ -60,13 +83,14 @@ def simulate_batch(scenes, plan, *, devices=None):
     for k, scene in enumerate(scenes):
         validate(scene)
         timegrid.check_plan(scene, plan)
-        if plan.scheme == "projection" and plan.stepping == "explicit":
-            dz = float(scene.h) / plan.nz
-            courant = 2.0 * float(scene.rheology.viscosity_bound(scene)) * plan.dt / dz**2
-            if courant > 1.0 + 1e-12:
-                raise ValueError(f"simulate_batch: scene {k} needs courant = {courant:.4g} on "
-                                 f"this plan; valid range (0, 1] (plan for the scene with the "
-                                 f"largest viscosity)")
+        if plan.scheme == "projection":
+            dt = float(timegrid.time_step(scene, plan.courant, plan.t_end, plan.nz))
+            needed = plan.block * int(timegrid.blocks_needed(plan.t_end, plan.block, dt))
+            if needed > plan.n_steps:
+                raise ValueError(f"simulate_batch: scene {k} needs {needed} steps of {dt:.3g} s "
+                                 f"to reach t_end = {plan.t_end:g} s; the plan has n_steps = "
+                                 f"{plan.n_steps} (plan for the scene with the largest "
+                                 "viscosity)")
     devices = list(jax.devices() if devices is None else devices)
     n = len(scenes)
     padded = scenes + [scenes[-1]] * (-n % len(devices))

@@ -26,7 +26,10 @@ class Solution:
     courant: achieved 2 nu_max dt / dZ^2 of the projection scheme (must be <= 1 for stability),
     or the largest dt |b'| / ((h - b) dY) of the moving-interface scheme (eq. 25, exceeded on the
     first step and where b' accelerates, since the step uses the previous b').
-    plan: the static settings (:class:`~jaxflow.timegrid.Plan`).
+    plan: the static settings (:class:`~jaxflow.timegrid.Plan`);
+    sample_times [s], sample_b [m]: b at ``plan.sample_times`` (interface samples without
+    profiles, as snapshot_b), None for schemes that do not take them; dt: the time step taken
+    [s] (projection: computed from the parameters evaluated; None otherwise).
     """
 
     t: object
@@ -40,6 +43,9 @@ class Solution:
     snapshot_b: object
     courant: object
     plan: Plan = static()
+    sample_times: object = None
+    sample_b: object = None
+    dt: object = None
 
     @property
     def scheme(self) -> str:

@@ -14,8 +14,12 @@ Every member answers, for a scene (angles, h, g) and times t [s], heights Z [m]:
 * ``future_minimum(scene, t)``: a lower bound of S(t', Z) over t' >= t and Z in [0, h]. A layer
   at rest stays at rest once this is >= 0, which is what lets a run skip its steps after the stop.
 
+* ``knots(scene)``: the times [s] at which dS/dt may jump (a tabulated series' times); S(., Z)
+  is smooth between them;
+
 and declares ``time_dependent`` and ``depth_dependent`` (class constants) so that the schemes plan
-only what a scene needs, and ``parameters`` (:class:`jaxflow.parameters.Parameter`: name, unit,
+only what a scene needs, ``time_shape`` (how S(., Z) varies between its knots: "affine",
+"monotone_rate" or "general", read by the exact inviscid solution to find every extremum of A), and ``parameters`` (:class:`jaxflow.parameters.Parameter`: name, unit,
 default, valid range) read by the command line, the campaign schema and the fit.
 
 Sign conventions. Eq. (14): S = g cos(theta) (tan(delta) - tan(theta)). Eq. (49) adds
@@ -47,9 +51,17 @@ class Source:
     time_dependent: ClassVar[bool] = False
     depth_dependent: ClassVar[bool] = False
     parameters: ClassVar[tuple] = ()
+    #: How S(., Z) varies in time between consecutive :meth:`knots`: "affine" (linear in t),
+    #: "monotone_rate" (smooth for all t >= 0, with dS/dt monotone: convex or concave), or
+    #: "general" (nothing known; the exact inviscid solution then refuses the source).
+    time_shape: ClassVar[str] = "general"
 
     def value(self, scene, t, Z):
         raise NotImplementedError
+
+    def knots(self, scene):
+        """Times [s] at which dS/dt may jump, shape (K,); none for a smooth member."""
+        return jnp.zeros((0,))
 
     def integral(self, scene, t, Z):
         raise NotImplementedError
@@ -83,6 +95,7 @@ class Friction(Source):
     """S = g cos(theta) (tan(delta) - tan(theta)), eq. (14): simple shear, the default."""
 
     name = "friction"
+    time_shape = "affine"
 
     def value(self, scene, t, Z):
         S0 = _gcos(scene) * (jnp.tan(scene.delta) - jnp.tan(scene.theta))
@@ -110,6 +123,7 @@ class FrontPassage(Source):
 
     name = "front"
     time_dependent = True
+    time_shape = "monotone_rate"  # dS/dt = g cos(theta) A/T exp(-t/T): monotone in t
     parameters = (
         Parameter("front_amplitude", "amplitude", "1", 0.0, (-1.0, 1.0),
                   "|dh/dX| at the front's arrival (eq. 49; 0.125 at 22 deg, section 5)"),
@@ -144,9 +158,10 @@ class SideWalls(Source):
 
     name = "walls"
     depth_dependent = True
+    time_shape = "affine"  # constant in t
     parameters = (
         Parameter("wall_friction", "mu_w", "1", 0.0, (0.0, 2.0),
-                  "Coulomb friction coefficient of the side walls"),
+                  "Coulomb friction coefficient of the side walls", worst="low"),
         Parameter("channel_width", "width", "m", 0.2, (0.0, 100.0),
                   "distance between the side walls", low_open=True),
     )
@@ -178,6 +193,11 @@ class Tabulated(Source):
 
     name = "tabulated"
     time_dependent = True
+    time_shape = "affine"  # linear between its times, held outside them
+
+    def knots(self, scene):
+        """The series' times [s]: S is linear between them."""
+        return jnp.asarray(self.times)
 
     def _scale(self, scene):
         return 1.0 if self.quantity == "S" else _gcos(scene)
@@ -238,6 +258,20 @@ class Sum(Source):
     def parameters(self):
         return tuple(p for m in self.members for p in m.parameters)
 
+    @property
+    def time_shape(self):
+        """"affine" if every term is; "monotone_rate" if one term has a monotone rate and the
+        others are affine (the rate of the sum is then monotone between the knots); else
+        "general" (two curved terms may bend in opposite directions)."""
+        curved = [m.time_shape for m in self.members if m.time_shape != "affine"]
+        if not curved:
+            return "affine"
+        return "monotone_rate" if curved == ["monotone_rate"] else "general"
+
+    def knots(self, scene):
+        return jnp.concatenate([jnp.zeros((0,))] + [jnp.ravel(m.knots(scene))
+                                                     for m in self.members])
+
     def terms(self):
         return tuple(self.members)
 
@@ -270,3 +304,7 @@ def replace_member(source, kind, **changes):
     else:
         terms.append(kind(**changes))
     return terms[0] if len(terms) == 1 else Sum(tuple(terms))
+
+
+#: Members that add to eq. (14) and whose parameters a campaign or the command line can set.
+OPTIONAL_TERMS = (FrontPassage, SideWalls)

@@ -9,19 +9,23 @@ time grid: when a parameter moves away from the planned value the grid does not 
 achieved Courant number is reported in the solution (``Solution.courant``) so a caller can see when
 it exceeds 1. To differentiate, plan once and pass ``plan=`` to ``simulate``.
 
-The run length defaults to the first time at which the layer is known to be at rest: the maximum
-principle gives max_Z U(t) <= U^0(h) - S t for any nu >= 0 (the diffusion term of eq. (3) is <= 0
-at a maximum, and the discrete scheme (29) under (30) inherits it), so t_stop(nu) <= t_stop(0) =
-U^0(h)/S (eq. 17). The default end time is that bound plus 1% (and two steps), capped at
-``MAX_TIME``."""
+The run length defaults to the first time at which the layer is known to be at rest for good: the
+maximum principle gives max_Z U(t) <= U^0(h) - S t for any nu >= 0 and a constant S (the
+diffusion term of eq. (3) is <= 0 at a maximum, and the discrete scheme (29) under (30) inherits
+it), so t_stop(nu) <= t_stop(0) = U^0(h)/S (eq. 17); :func:`stopping_bound` gives the same bound
+for a source that varies in time and depth. The default end time is that bound plus 1%, capped
+at ``MAX_TIME``."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
 
+import jax.numpy as jnp
+import numpy as np
+
 from jaxflow import analytic, validation
-from jaxflow.rheology import ConstantViscosity, Inviscid
+from jaxflow.rheology import ConstantViscosity
 
 MAX_TIME = 100.0  # s: longest default run; a layer still moving then reports t_stop null
 MIN_STEPS = 400  # time steps at least, so that b(t) is resolved even when the CFL step is large
@@ -35,6 +39,57 @@ STEPPINGS = ("explicit", "implicit")
 MAX_IMPLICIT_COURANT = 1e6  # 2 nu dt / dZ^2 of an implicit step; beyond, dt is set by t_end alone
 BLOCK_STEPS = 64  # steps per block of the projection driver (observables computed per block)
 BLOCK_CELLS = 2**20  # at most this many values of the block's profiles (8 MiB in float64)
+
+def time_step(scene, courant, t_end, nz):
+    """dt [s] at this scene's parameters: 2 nu_max dt / dZ^2 = courant (eq. 30), at most
+    t_end / MIN_STEPS. Traceable: under ``jit`` the step follows the viscosity being evaluated."""
+    dz = scene.h / nz
+    nu = scene.rheology.viscosity_bound(scene)
+    safe = jnp.where(nu > 0.0, nu, 1.0)
+    dt_cfl = jnp.where(nu > 0.0, courant * dz**2 / (2.0 * safe), jnp.inf)
+    return jnp.minimum(dt_cfl, t_end / MIN_STEPS)
+
+def blocks_needed(t_end, block, dt):
+    """Blocks of ``block`` steps of dt that reach past t_end (one more when it falls on an edge)."""
+    return jnp.floor(t_end / (block * dt)) + 1.0
+
+
+def stopping_bound(scene):
+    """A time [s] by which the layer is at rest for good, whatever nu >= 0 (+inf if none by
+    MAX_TIME).
+
+    Maximum principle: with A(t) = int_0^t S(s, h) ds (S is smallest at the free surface,
+    dS/dZ <= 0) and M(t) its running maximum, the spatially uniform supersolution
+    max(U^0(h), M(t)) - A(t) bounds max_Z U(t) for any nu >= 0; it vanishes once A reaches U^0(h)
+    at its running maximum. For a constant S this is eq. (17); for a source that changes in
+    time it is located on a grid of MAX_TIME / 2e5 and refined by bisection, and it counts only
+    if S >= 0 from then on (``future_minimum``).
+    """
+    u_top = float(scene.surface_velocity)
+    if not scene.source.time_dependent:
+        S = float(scene.source_at(0.0, scene.h))
+        return u_top / S if S > 0.0 else math.inf
+
+    def uniform_bound(t):
+        A = np.asarray(scene.source.integral(scene, jnp.asarray(t), scene.h), dtype=float)
+        return np.maximum(u_top, np.maximum.accumulate(np.maximum(A, 0.0))) - A
+
+    t = np.linspace(0.0, MAX_TIME, 200_001)
+    moving = np.flatnonzero(uniform_bound(t) > 1e-12 * u_top)
+    if moving.size == 0:
+        return 0.0
+    last = moving[-1]
+    if last + 1 >= t.size:
+        return math.inf
+    lo, hi = t[last], t[last + 1]
+    for _ in range(60):  # A is increasing across [lo, hi]: the crossing of U^0(h)
+        mid = 0.5 * (lo + hi)
+        A = float(scene.source.integral(scene, mid, scene.h))
+        lo, hi = (mid, hi) if A < u_top else (lo, mid)
+    if float(scene.source.future_minimum(scene, hi)) < 0.0:
+        return math.inf
+    return hi
+
 
 #: Named accuracy presets, from the measured speed/accuracy front of docs/speed_accuracy.md
 #: (theta = 22 deg, nu = 5e-5: rms error of b over [0, 0.9 t_stop], relative error of t_stop,
@@ -67,7 +122,14 @@ class Plan:
     solve, any courant) for the projection scheme; block: steps per block of the projection
     driver, a multiple of record_every that divides n_steps (see
     :mod:`jaxflow.schemes.projection`); stop_early: skip the blocks after the stop (the outputs
-    are the same either way; False only measures what the skip saves).
+    are the same either way; False only measures what the skip saves); sample_times: times [s]
+    at which b alone is wanted (``Solution.sample_b``; the projection scheme reconstructs it only
+    there).
+
+    Projection scheme: the run reaches t_end; dt is recomputed at run time from the parameters
+    evaluated (2 nu_max dt / dZ^2 = courant, at most t_end / MIN_STEPS), so ``dt`` and
+    ``n_steps`` are those of the scene the plan was made for and n_steps is the most steps any
+    evaluation may take (fewer are taken where the viscosity allows a longer step).
     """
 
     scheme: str
@@ -84,6 +146,7 @@ class Plan:
     stepping: str = "explicit"
     block: int = 1
     stop_early: bool = True
+    sample_times: tuple = ()
 
     @property
     def n_records(self) -> int:
@@ -93,9 +156,7 @@ class Plan:
 def choose_scheme(scene, requested: str):
     """(scheme, reason): the least model the scene needs, or the one requested."""
     validation.check_choice("scheme", requested, SCHEMES)
-    inviscid = isinstance(scene.rheology, Inviscid) or (
-        isinstance(scene.rheology, ConstantViscosity) and float(scene.rheology.nu) == 0.0
-    )
+    inviscid = scene.rheology.inviscid
     if requested == "auto":
         if inviscid:
             return "analytic", "auto: inviscid scene, exact solution eqs. (15)-(17)"
@@ -112,7 +173,8 @@ def choose_scheme(scene, requested: str):
     if requested == "moving-interface" and not isinstance(scene.rheology, ConstantViscosity):
         raise ValueError(f"scheme = 'moving-interface' supports rheology 'constant' only; got "
                          f"'{scene.rheology.name}'")
-    if requested == "moving-interface" and float(scene.source_term) <= 0.0:
+    if requested == "moving-interface" and scene.constant_source and float(
+            scene.source_term) <= 0.0:
         raise ValueError("scheme = 'moving-interface' tracks a static layer, which needs "
                          "theta < delta (eq. 11); use scheme 'projection'")
     return requested, f"requested: {requested}"
@@ -143,7 +205,7 @@ def block_size(nz, record_every):
 
 def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapshots=None,
          courant=None, record_every=None, dtype=None, interface="continuous", dt_max=DT0,
-         stepping=None) -> Plan:
+         stepping=None, samples=()) -> Plan:
     """Fix the scheme, grid and time steps for a concrete, validated scene.
 
     preset: "fast", "default" or "fine" (:data:`PRESETS`): values of nz, courant, stepping, dtype
@@ -151,7 +213,8 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
     float64, b recorded every step).
 
     nz: cells (>= 4); t_end: end time [s] (default: the stopping bound of the module docstring);
-    snapshots: times [s] of U(Z) profiles (default: 0, 1/4, 1/2, 3/4 of t_end);
+    snapshots: times [s] of U(Z) profiles (default: 0, 1/4, 1/2, 3/4 of t_end); samples: times
+    [s] at which b alone is wanted (``Solution.sample_b``);
     courant: 2 nu_max dt/dZ^2, in (0, 1] for explicit steps (eq. 30), up to 1e6 for implicit ones;
     record_every: record b every this many steps; stepping: "explicit" or "implicit" (projection
     scheme, constant viscosity);
@@ -186,19 +249,19 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
         "courant", courant, 0.0, 1.0 if stepping == "explicit" else MAX_IMPLICIT_COURANT,
         low_open=True)
     if t_end is None:
-        t_bound = float(analytic.stopping_time(scene))
+        t_bound = stopping_bound(scene)
         t_end = min(1.01 * t_bound, MAX_TIME) if math.isfinite(t_bound) else MAX_TIME
-        extra_steps = 2
+        t_end = max(t_end, 1e-300)
     else:
         t_end = validation.check_range("t_end", t_end, 0.0, low_open=True, unit="s")
-        extra_steps = 0
     if snapshots is None:
         snapshots = tuple(f * t_end for f in (0.0, 0.25, 0.5, 0.75))
 
-    def checked(snapshots, end):
-        return tuple(validation.check_range("snapshot time", s, 0.0, end, unit="s")
-                     for s in snapshots)
+    def checked(times, name="snapshot time"):
+        return tuple(validation.check_range(name, s, 0.0, t_end, unit="s") for s in times)
 
+    snapshots = checked(snapshots)
+    samples = checked(samples, "sample time")
     if chosen == "moving-interface":
         dt_max = validation.check_range("dt_max", dt_max, 0.0, low_open=True, unit="s")
         # The CFL-limited end of the run moves b by at most a fraction dY of h - b per step: about
@@ -214,33 +277,31 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
                 f"{t_end / (MAX_STEPS - spare):.3g} s")
         return Plan(
             scheme=chosen, reason=reason, nz=nz, n_steps=math.ceil(t_end / dt_max) + spare,
-            dt=dt_max, record_every=1, snapshot_times=checked(snapshots, t_end), dtype=dtype,
-            courant=courant,
-            interface="tracked", t_end=t_end,
+            dt=dt_max, record_every=1, snapshot_times=snapshots, dtype=dtype,
+            courant=courant, interface="tracked", t_end=t_end, sample_times=samples,
         )
-    dz = float(scene.h) / nz
-    nu_max = float(scene.rheology.viscosity_bound(scene))
-    dt_cfl = courant * dz**2 / (2.0 * nu_max) if nu_max > 0 else math.inf
-    if chosen == "projection":
-        n_steps = max(math.ceil(t_end / dt_cfl), MIN_STEPS)
-    else:
-        n_steps = ANALYTIC_RECORDS
-    block = block_size(nz, record_every) if chosen == "projection" else record_every
-    if block * math.ceil(n_steps / block) > MAX_STEPS:
+    if chosen == "analytic":
+        block = record_every
+        n_steps = block * math.ceil(ANALYTIC_RECORDS / block)
+        return Plan(scheme=chosen, reason=reason, nz=nz, n_steps=n_steps, dt=t_end / n_steps,
+                    record_every=record_every, snapshot_times=snapshots, dtype=dtype,
+                    courant=0.0, interface=interface, t_end=t_end, stepping=stepping,
+                    block=block, sample_times=samples)
+    dt = float(time_step(scene, courant, t_end, nz))
+    block = block_size(nz, record_every)
+    n_blocks = t_end / (block * dt)
+    if n_blocks + 1 > MAX_STEPS // block:
         if block > MAX_STEPS // 2:
             raise ValueError(f"record_every = {record_every} is larger than the run allows; valid "
                              f"range 1 <= record_every <= {MAX_STEPS // 2}")
+        nu_max = float(scene.rheology.viscosity_bound(scene))
         raise ValueError(
-            f"nu_max = {nu_max:g} m^2/s with nz = {nz} needs {n_steps} time steps of "
-            f"{dt_cfl:.3g} s (CFL condition, eq. 30) to reach t_end = {t_end:g} s; at most "
-            f"{MAX_STEPS} are allowed: use fewer cells or a shorter t_end")
-    n_steps = block * math.ceil(n_steps / block)
-    dt = t_end / n_steps
-    if extra_steps:  # the stopping bound is reached inside the run, not on its last step
-        n_steps += block * math.ceil(extra_steps * record_every / block)
+            f"nu_max = {nu_max:g} m^2/s with nz = {nz} needs {t_end / dt:.3g} time steps of "
+            f"{dt:.3g} s (CFL condition, eq. 30) to reach t_end = {t_end:g} s; at most "
+            f"{MAX_STEPS} are allowed: use fewer cells or a shorter run")
+    n_steps = block * int(blocks_needed(t_end, block, dt))
     return Plan(
         scheme=chosen, reason=reason, nz=nz, n_steps=n_steps, dt=dt, record_every=record_every,
-        snapshot_times=checked(snapshots, n_steps * dt), dtype=dtype,
-        courant=2.0 * nu_max * dt / dz**2,
-        interface=interface, t_end=n_steps * dt, stepping=stepping, block=block,
+        snapshot_times=snapshots, dtype=dtype, courant=courant, interface=interface,
+        t_end=t_end, stepping=stepping, block=block, sample_times=samples,
     )

@@ -7,7 +7,7 @@ import pytest
 from helpers import assert_matches_central_differences, fitted_order, rms_on
 
 import jaxflow as jf
-from jaxflow.schemes.projection import implicit_pivots, implicit_step
+from jaxflow.schemes.projection import Aux, implicit_pivots, implicit_step
 
 
 def obstacle_matrix(r, nz):
@@ -47,13 +47,14 @@ def test_obstacle_solve_is_exact(r):
     nz, dz, dt = 60, 1e-3, 1.0
     scene = jf.Scene.from_degrees(22.0, 26.0, h=nz * dz, rheology=jf.ConstantViscosity(
         r * dz**2 / dt))
-    prepare, step = implicit_step(nz, dt)
-    aux = prepare(scene.replace(h=jnp.asarray(scene.h)))
     S = float(scene.source_term)
+    r_ = jnp.asarray(r)
+    aux = Aux(dt=jnp.asarray(dt), dz=dz, depth=None, Z=None, S=jnp.asarray(S),
+              implicit=(r_, *implicit_pivots(r_, nz, jnp.float64)))
     M = obstacle_matrix(r, nz)
     for _ in range(5):
         U = np.cumsum(np.where(np.arange(nz) < rng.integers(0, nz), 0.0, rng.random(nz)))
-        V = np.asarray(step(jnp.asarray(U)[None], scene, aux)[0])
+        V = np.asarray(implicit_step(jnp.asarray(U)[None], 0.0, scene, aux)[0])
         ours = np.maximum(V, 0.0)
         ref = primal_dual_active_set(M, U - dt * S)
         assert np.max(np.abs(ours - ref)) <= 1e-10 * max(U.max(), 1.0)

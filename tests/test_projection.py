@@ -113,7 +113,7 @@ def test_snapshot_b_is_b_of_every_step_interpolated(rheology, record_every):
     every_step = jf.simulate(scene, nz=60, record_every=1, t_end=1.6)
     dt = every_step.plan.dt
     times = (0.0, 0.3 * dt, 5 * dt, 5.5 * dt, 6 * dt, 63.2 * dt, 0.41, 0.410001,
-             float(every_step.t_stop) + 30 * dt, every_step.plan.n_steps * dt)
+             float(every_step.t_stop) + 30 * dt, every_step.plan.t_end)
     sol = jf.simulate(scene, nz=60, record_every=record_every, t_end=1.6, snapshots=times)
     expected = np.interp(times, np.asarray(every_step.t), np.asarray(every_step.b))
     np.testing.assert_allclose(np.asarray(sol.snapshot_b), expected, rtol=0, atol=1e-15)

@@ -31,7 +31,8 @@ def numpy_projection(U0, h, nu, S, dt, n_steps):
 def test_projection_matches_a_numpy_loop(theta):
     scene = jf.Scene.from_degrees(theta, 26.0, rheology=jf.ConstantViscosity(1e-4))
     base = jf.plan(scene, nz=16)
-    steps = (0, 7, 8, base.n_steps // 3, base.n_steps - 1, base.n_steps)
+    last = int(base.t_end // base.dt)  # the last step at or before t_end
+    steps = (0, 7, 8, last // 3, last - 1, last)
     times = tuple(k * base.dt for k in steps) + ((7.25) * base.dt,)
     plan = jf.plan(scene, nz=16, snapshots=times)
     assert plan.n_steps == base.n_steps and plan.dt == base.dt

@@ -8,11 +8,22 @@ import pathlib
 
 from jaxflow.calibrate.data import check_scene, load_dataset
 from jaxflow.calibrate.tomlcheck import Located, finite_number, show
+from jaxflow.parameters import Parameter
+from jaxflow.rheology import RHEOLOGIES
+from jaxflow.sources import OPTIONAL_TERMS
 from jaxflow.timegrid import MAX_IMPLICIT_COURANT, PRESETS
 
-FREE = {"constant": ("nu", "delta_deg"), "mu-i": ("delta_deg", "mu2_deg")}
-UNITS = {"nu": "m^2/s", "delta_deg": "deg", "mu2_deg": "deg"}
-DEFAULT_DELTA_DEG = 26.0
+#: delta, the scene's friction angle (mu_s = tan delta, eq. 14): fitted with every rheology.
+DELTA = Parameter("delta_deg", "delta", "deg", 26.0, (0.0, 90.0), "friction angle",
+                  low_open=True, high_open=True, worst="low")
+#: The parameters a campaign may free, by rheology, from the families' metadata.
+PARAMETERS = {
+    name: {p.name: p for p in (*cls.parameters[:1], DELTA,
+                               *(q for term in OPTIONAL_TERMS for q in term.parameters))}
+    for name, cls in RHEOLOGIES.items() if name != "inviscid"}
+FREE = {name: tuple(table) for name, table in PARAMETERS.items()}
+UNITS = {p.name: p.unit for table in PARAMETERS.values() for p in table.values()}
+DEFAULT_DELTA_DEG = DELTA.default
 
 
 @dataclasses.dataclass(frozen=True)
@@ -21,11 +32,16 @@ class FreeParameter:
     initial: float
     low: float
     high: float
+    meta: Parameter = None
 
     @property
     def log_scale(self):
-        """nu spans decades: it is optimised in log space."""
-        return self.name == "nu"
+        """Parameters that span decades (nu) are optimised in log space."""
+        return self.meta.log if self.meta is not None else self.name == "nu"
+
+    @property
+    def worst(self):
+        return self.meta.worst if self.meta is not None else "high"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,7 +87,7 @@ def load_campaign(path) -> Campaign:
         raise ValueError(f"{toml.where('dataset')}: data set {shown}: {err}") from None
     rheology = head.get("rheology", "constant")
     if not isinstance(rheology, str) or rheology not in FREE:
-        toml.fail("rheology", f"rheology = {show(rheology)} is not one of: constant, mu-i")
+        toml.fail("rheology", f"rheology = {show(rheology)} is not one of: {', '.join(FREE)}")
     scheme = head.get("scheme", "projection")
     if scheme != "projection":
         toml.fail("scheme", f"scheme = {show(scheme)}: calibration needs gradients, which only "
@@ -112,11 +128,14 @@ def load_campaign(path) -> Campaign:
         low, high = values
         if not low < high:
             toml.fail(name, f"{name}: bounds [{low:g}, {high:g}] must have low < high")
-        if name == "nu" and low <= 0.0:
-            toml.fail(name, f"nu: lower bound {low:g} must be > 0 m^2/s (it is fitted in log "
-                      "space)")
-        if name != "nu" and not (0.0 < low and high < 90.0):
-            toml.fail(name, f"{name}: bounds [{low:g}, {high:g}] must lie in (0, 90) deg")
+        meta = PARAMETERS[rheology][name]
+        if meta.log and low <= 0.0:
+            toml.fail(name, f"{name}: lower bound {low:g} must be > 0 {meta.unit} (it is fitted "
+                      "in log space)")
+        valid_lo, valid_hi = meta.bounds
+        if not ((low > valid_lo if meta.low_open or meta.log else low >= valid_lo)
+                and (high < valid_hi if meta.high_open else high <= valid_hi)):
+            toml.fail(name, f"{name}: bounds [{low:g}, {high:g}] must lie in {meta.interval()}")
         initial = toml.number(spec, "initial", f"parameter {name}", after=line - 1)
         if not low < initial < high:
             toml.fail(name, f"{name}: initial = {initial:g} {UNITS[name]} is not strictly "
@@ -124,7 +143,7 @@ def load_campaign(path) -> Campaign:
         if name in fixed:  # reported at the [fixed] line
             toml.fail(name, f"{name} is both free ([parameters]) and fixed ([fixed])",
                       (toml.line_of("fixed") or 1) - 1)
-        free.append(FreeParameter(name, initial, low, high))
+        free.append(FreeParameter(name, initial, low, high, meta))
 
     optimizer = toml.table(doc, "optimizer", "the campaign file")
     toml.check_keys(optimizer, ("steps", "tolerance"), "[optimizer]")

@@ -14,9 +14,11 @@ import re
 import numpy as np
 
 from jaxflow.calibrate.tomlcheck import SHOWN, Located, read_text, show, show_path
+from jaxflow.sources import OPTIONAL_TERMS
 
+SOURCE_PARAMETERS = {p.name: p for term in OPTIONAL_TERMS for p in term.parameters}
 SCENE_KEYS = ("h", "b0", "initial_profile", "alpha1", "alpha2", "beta", "alpha3", "g",
-              "delta_deg", "nu", "mu2_deg", "I0", "d", "phi")
+              "delta_deg", "nu", "mu2_deg", "I0", "d", "phi", *SOURCE_PARAMETERS)
 PROFILES = ("linear", "exponential", "bagnold")
 MAX_TIME = 1000.0  # s: anything later is taken for a unit error
 MAX_SPEED = 50.0  # m/s: likewise
@@ -159,6 +161,10 @@ def check_scene(toml, scene, context, base=None):
     for key in ("delta_deg", "mu2_deg"):
         if key in scene:
             toml.number(scene, key, context, 0.0, 90.0, low_open=True, high_open=True)
+    for key, p in SOURCE_PARAMETERS.items():
+        if key in scene:
+            toml.number(scene, key, context, *p.bounds, low_open=p.low_open,
+                        high_open=p.high_open)
     return h
 
 

@@ -32,6 +32,7 @@ import numpy as np
 import optax
 
 from jaxflow._files import atomic_write
+from jaxflow.calibrate.campaign import UNITS
 from jaxflow.calibrate.model import Misfit
 
 GRADIENT_TOLERANCE = 1e-10
@@ -145,7 +146,7 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
         "synthetic_data": campaign.dataset.synthetic, "rheology": campaign.rheology,
         "scheme": campaign.scheme, "nz": campaign.nz,
         "parameters": dict(zip(names, p.tolist(), strict=True)),
-        "units": {n: {"nu": "m^2/s", "delta_deg": "deg", "mu2_deg": "deg"}[n] for n in names},
+        "units": {n: UNITS[n] for n in names},
         "initial": initial, "misfit": final, "steps": len(history), "converged": converged,
         "uncertainty": (dict(zip(names, se.tolist(), strict=True)) if se is not None
                         else {n: None for n in names}),

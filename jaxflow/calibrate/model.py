@@ -4,9 +4,9 @@ misfit = sum over every observation of ((model - data) / sigma)^2, a chi-square:
 U(Z) samples and stopping times, all slopes together. Free parameters are optimised in an
 unconstrained variable x mapped into their bounds: p = low + (high - low) sigmoid(x), in log space
 for nu. Each slope has its own static plan (a static argument of the jitted solver), built once
-per campaign at the corner of the parameter box that needs the smallest time step and the longest
-run (nu and mu2 at their upper bounds, delta at its lower bound), so that the CFL condition holds
-everywhere in the box. A slope is simulated only as far as its last observation, or until the
+per campaign at the corner of the parameter box that needs the most steps (each parameter at its
+``worst`` bound: nu and mu2 high, delta low, ...); it fixes only the largest number of steps, and
+each evaluation takes the CFL step (30) of the parameters it evaluates, so its cost follows them. A slope is simulated only as far as its last observation, or until the
 layer has stopped when a stopping time is observed; b is reconstructed only at the observation
 times, from the profiles of the two steps around each (``Solution.snapshot_b``, equal to
 interpolating b recorded at every step), and the steps after the stop are skipped
@@ -23,16 +23,29 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import jaxflow as jf
 from jaxflow import timegrid
 from jaxflow._pytree import along
 from jaxflow.observables import threshold_height
+from jaxflow.profiles import BagnoldProfile, ExponentialProfile, LinearProfile
+from jaxflow.rheology import RHEOLOGIES
+from jaxflow.scene import Scene
 from jaxflow.schemes import projection
+from jaxflow.simulate import simulate
+from jaxflow.sources import OPTIONAL_TERMS, Friction
 from jaxflow.timegrid import MAX_TIME
 
 DEFAULTS = {"h": 0.02, "b0": 0.005, "initial_profile": "linear", "alpha1": 70.0, "alpha2": 0.1,
-            "beta": 130.0, "alpha3": 545.0, "g": 9.81, "delta_deg": 26.0, "nu": 5e-5,
-            "mu2_deg": 28.0, "I0": 0.279, "d": 7e-4, "phi": 0.62}
+            "beta": 130.0, "alpha3": 545.0, "g": 9.81, "delta_deg": 26.0,
+            **{p.name: p.default for cls in RHEOLOGIES.values() for p in cls.parameters},
+            **{p.name: p.default for cls in OPTIONAL_TERMS for p in cls.parameters}}
+PROFILES = {"linear": lambda v: LinearProfile(v["alpha1"]),
+            "exponential": lambda v: ExponentialProfile(v["alpha2"], v["beta"]),
+            "bagnold": lambda v: BagnoldProfile(v["alpha3"])}
+
+
+def source_terms(names):
+    """The optional source members (eq. 49's front, side walls) that a campaign mentions."""
+    return tuple(cls for cls in OPTIONAL_TERMS if any(p.name in names for p in cls.parameters))
 
 
 class Misfit:
@@ -46,6 +59,8 @@ class Misfit:
         self.low = np.array([p.low for p in campaign.free])
         self.high = np.array([p.high for p in campaign.free])
         self.log = np.array([p.log_scale for p in campaign.free])
+        mentioned = {*self.names, *campaign.fixed, *campaign.dataset.scene}
+        self.terms = source_terms(mentioned)
         self.groups = [self._group(theta) for theta in campaign.dataset.slopes]
 
     # -- parameters ---------------------------------------------------------------------------
@@ -71,16 +86,14 @@ class Misfit:
         """The Scene at one slope for free-parameter values (physical units, ordered by names)."""
         v = dict(self.inputs)
         v.update({name: values[i] for i, name in enumerate(self.names)})
-        profile = {"linear": lambda: jf.LinearProfile(v["alpha1"]),
-                   "exponential": lambda: jf.ExponentialProfile(v["alpha2"], v["beta"]),
-                   "bagnold": lambda: jf.BagnoldProfile(v["alpha3"])}[v["initial_profile"]]()
-        if self.campaign.rheology == "constant":
-            rheology = jf.ConstantViscosity(v["nu"])
-        else:
-            rheology = jf.MuI(mu2=jnp.tan(jnp.deg2rad(v["mu2_deg"])), I0=v["I0"], d=v["d"],
-                              phi=v["phi"])
-        return jf.Scene(theta=math.radians(theta_deg), delta=jnp.deg2rad(v["delta_deg"]),
-                        h=v["h"], b0=v["b0"], profile=profile, rheology=rheology, g=v["g"])
+        cls = RHEOLOGIES[self.campaign.rheology]
+        rheology = cls(**{p.field: p.to_field(v[p.name]) for p in cls.parameters})
+        source = Friction()
+        for term in self.terms:
+            source = source + term(**{p.field: v[p.name] for p in term.parameters})
+        return Scene(theta=math.radians(theta_deg), delta=jnp.deg2rad(v["delta_deg"]),
+                     h=v["h"], b0=v["b0"], profile=PROFILES[v["initial_profile"]](v),
+                     rheology=rheology, g=v["g"], source=source)
 
     # -- observations -------------------------------------------------------------------------
     def _group(self, theta):
@@ -88,47 +101,54 @@ class Misfit:
         interface = [o for o in d.interface if o.theta_deg == theta]
         velocity = [o for o in d.velocity if o.theta_deg == theta]
         stops = [o for o in d.stopping_time if o.theta_deg == theta]
+        # U(Z) profiles where the data need them (velocity profiles, thresholded interfaces);
+        # b alone at the other interface times (Solution.sample_b, reconstructed inside the
+        # blocks that hold them)
         snap_times = sorted({o.time for o in velocity}
-                            | {float(t) for o in interface for t in o.t})
-        last = max([0.0, *snap_times, *(float(o.t[-1]) for o in interface)])
-        worst = np.array([p.low if p.name == "delta_deg" else p.high for p in c.free])
+                            | {float(t) for o in interface if o.threshold for t in o.t})
+        sample_times = sorted({float(t) for o in interface if not o.threshold for t in o.t})
+        last = max([0.0, *snap_times, *sample_times])
+        worst = np.array([p.low if p.worst == "low" else p.high for p in c.free])
         planning = self.scene(theta, worst)
         if stops:
-            bound = float(jf.analytic.stopping_time(planning))
+            bound = timegrid.stopping_bound(planning)
             t_end = max(1.01 * bound, last) if math.isfinite(bound) else MAX_TIME
         else:
             t_end = last if last > 0.0 else None
-        # b at the observation times comes from the profiles of the steps around them
-        # (Solution.snapshot_b), so b is recorded only once per block, where the mu(I) interface
-        # curvature needs it
+        # the time step follows the parameters evaluated; the plan at the corner of the box that
+        # needs the most steps fixes only their largest number. b is recorded once per block,
+        # where the mu(I) interface curvature needs it
         every = timegrid.BLOCK_STEPS
-        plan = jf.plan(planning, nz=c.nz, t_end=t_end, snapshots=tuple(snap_times),
-                       courant=c.courant, record_every=every, stepping=c.stepping)
+        plan = timegrid.plan(planning, nz=c.nz, t_end=t_end, snapshots=tuple(snap_times),
+                             samples=tuple(sample_times), courant=c.courant,
+                             record_every=every, stepping=c.stepping)
         if not self.economical:  # the same steps, continued to the stopping bound, all recorded
-            bound = float(jf.analytic.stopping_time(planning))
+            bound = timegrid.stopping_bound(planning)
             bound = 1.01 * bound if math.isfinite(bound) else MAX_TIME
             block = timegrid.block_size(c.nz, 1)
             n = max(plan.n_steps, block * math.ceil(bound / plan.dt / block))
-            plan = dataclasses.replace(plan, n_steps=n, t_end=n * plan.dt, record_every=1,
-                                       block=block, stop_early=False)
+            plan = dataclasses.replace(plan, n_steps=n, t_end=max(plan.t_end, bound),
+                                       record_every=1, block=block, stop_early=False)
         index = {t: k for k, t in enumerate(snap_times)}
+        samples = {t: k for k, t in enumerate(sample_times)}
         return {"theta": theta, "plan": plan, "interface": interface, "velocity": velocity,
-                "stops": stops, "snap_index": index}
+                "stops": stops, "snap_index": index, "sample_index": samples}
 
     # -- the model ------------------------------------------------------------------------------
     def _residuals_of_group(self, g, values):
         return self._residuals_of_solution(
-            g, jf.simulate(self.scene(g["theta"], values), plan=g["plan"]))
+            g, simulate(self.scene(g["theta"], values), plan=g["plan"]))
 
     def _residuals_of_solution(self, g, sol):
         h = sol.Z[-1] + 0.5 * (sol.Z[1] - sol.Z[0])
         out = []
         for o in g["interface"]:
-            rows = [g["snap_index"][float(t)] for t in o.t]
             if o.threshold:
+                rows = [g["snap_index"][float(t)] for t in o.t]
                 model = jnp.stack([threshold_height(sol.U[k], h, o.threshold) for k in rows])
             else:
-                model = sol.snapshot_b[jnp.asarray(rows)]
+                rows = [g["sample_index"][float(t)] for t in o.t]
+                model = sol.sample_b[jnp.asarray(rows)]
             out.append((model - o.b) / o.sigma)
         for o in g["velocity"]:
             U = sol.U[g["snap_index"][o.time]]
@@ -204,8 +224,8 @@ class Misfit:
     def simulate(self, theta, values, snapshots=None):
         """A forward run at one slope for plotting (its own plan, to the layer's stop)."""
         scene = self.scene(theta, [float(v) for v in values])
-        return jf.simulate(scene, nz=self.campaign.nz, snapshots=snapshots,
-                           courant=self.campaign.courant, stepping=self.campaign.stepping)
+        return simulate(scene, nz=self.campaign.nz, snapshots=snapshots,
+                        courant=self.campaign.courant, stepping=self.campaign.stepping)
 
 
 def _forward_mode_gradient(value, value_and_gradient):

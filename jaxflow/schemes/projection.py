@@ -4,11 +4,12 @@ On the cell-centred grid Z_j = (j - 1/2) dZ (j = 1..nz), with the ghost values U
 at the bed) and U_{nz+1} = U_nz (free surface, the top flux vanishes), a step is one of
 
 * explicit (eq. 29, in the conservative form of eq. 43 so that every rheology supplies only its
-  face flux Phi_{j+1/2}): U^{n+1/2}_j = U^n_j - dt S + dt (Phi_{j+1/2} - Phi_{j-1/2}) / dZ,
+  face flux Phi_{j+1/2}): U^{n+1/2}_j = U^n_j - dt S(t^n, Z_j) + dt (Phi_{j+1/2} - Phi_{j-1/2})
+  / dZ,
   U^{n+1} = max(U^{n+1/2}, 0), under the CFL condition (30);
 * implicit (constant viscosity; the backward-Euler option mentioned in section 4.2): U^{n+1} is
   the exact solution of the discrete obstacle problem U >= 0, M U - f >= 0, U . (M U - f) = 0 with
-  M = I - dt nu D2 (D2 the three-point Laplacian with the ghosts above) and f = U^n - dt S. M is a
+  M = I - dt nu D2 (D2 the three-point Laplacian with the ghosts above) and f = U^n - dt S(t^n). M is a
   tridiagonal M-matrix, so the solution is unique and obeys the maximum principle for every dt;
   because U^n increases with Z its contact set {U = 0} is a bottom interval, for which the
   Brennan-Schwartz elimination (eliminate from the free surface down, then substitute upwards from
@@ -18,23 +19,44 @@ at the bed) and U_{nz+1} = U_nz (free surface, the top flux vanishes), a step is
 
 Both are written as a map U^n -> V^n with U^{n+1} = max(V^n, 0): V is U^{n+1/2} for the explicit
 step and, for the implicit one, U^{n+1} where it is positive and min(f, 0) elsewhere, so that in
-both cases max_j V^n <= 0 exactly when the layer is at rest after the step. The stop is the first
-step with max U^n > 0 >= max V^n, located inside the step by linear interpolation (t_stop = 0
-when no cell centre lies in the initial flowing layer, which is then thinner than half a cell).
+both cases max_j V^n <= 0 exactly when the layer is at rest after the step. The stop is the last
+step with max U^n > 0 >= max V^n after which the layer stays at rest, located inside the step by
+linear interpolation (t_stop = 0 when no cell centre lies in the initial flowing layer, which is
+then thinner than half a cell); a layer that starts again (S turning negative) resets it.
 
-The interface is reconstructed from U on the parabola of eq. (32), C0 = S/nu (continuous form by
-default, :func:`jaxflow.observables.interface_position`, with C0 capped where the parabola is
-thinner than half a cell, :func:`jaxflow.observables.resolved_curvature`). For a depth-dependent
-C0 (mu(I)), C0 is taken at the interface depth recorded at the end of the previous block of steps.
+Sources: S(t, Z) comes from the scene (:mod:`jaxflow.sources`): a constant is prepared once, a
+depth profile once per run, a time-dependent source is evaluated at every step. Where S < 0 the
+projection leaves every cell moving: the whole layer flows, down to the bed (the ghost U_0 = -U_1
+is the no-slip condition there), and a static layer forms again from the bed when S turns
+positive (section 5). No scheme change is needed for that: the formulation (26) holds for any
+sign of S (it assumes dS/dZ <= 0).
+
+Time step: dt is computed at run time from the parameters being evaluated, 2 nu_max dt / dZ^2 =
+``plan.courant`` (eq. 30), at most t_end / MIN_STEPS; the plan fixes only the largest number of
+blocks (its n_steps, from the scene it was made for), and the blocks past t_end at this dt are
+skipped. A calibration's every evaluation therefore costs what its own viscosity needs, and its
+derivatives include the step's own dependence on nu (the discrete solution is a smooth function
+of the parameters through dt). A plan too short for a larger viscosity is stretched to reach
+t_end at a larger courant number, reported in ``Solution.courant`` (``simulate`` refuses it).
+
+The interface is reconstructed from U on the parabola of eq. (32), C0 = S/nu with S at the
+interface (continuous form by default, :func:`jaxflow.observables.interface_position`, with C0
+capped where the parabola is thinner than half a cell,
+:func:`jaxflow.observables.resolved_curvature`); b = 0 where S <= 0 at the bed. For a
+depth-dependent C0 (mu(I), side walls), C0 is taken at the interface recorded at the end of the
+previous block of steps.
 
 The driver: the steps are grouped in blocks of ``plan.block`` steps, a ``lax.scan`` over blocks of
 a ``lax.scan`` over steps. A block where an observable is needed within it (b recorded inside the
-block, a snapshot) keeps its K pre-projection profiles and computes the observables for the whole
-block at once, which costs far less than per step; any other block keeps only its last profile,
-records b there, and is run again in full only if the layer stopped inside it, to locate the stop.
-Snapshot profiles are written into their buffer outside the conditionals, so that it is updated in
-place. Once the layer has stopped, the remaining blocks are skipped by a ``lax.cond``: U = 0 then
-stays 0 (S > 0) and b = h, so the skipped outputs are exactly those a computed block would give.
+block, an observation time) keeps its K pre-projection profiles and computes the observables for
+the whole block at once, which costs far less than per step; any other block keeps only its last
+profile, records b there, and is run again in full only if the layer stopped inside it, to locate
+the stop. Which block holds an observation time is decided at run time (dt is traced); the
+profiles (``plan.snapshot_times``) and interface samples (``plan.sample_times``, b alone) are
+written into their buffers outside the conditionals, so that they are updated in place. Once the
+layer has stopped and the source says S >= 0 from then on (``future_minimum``), the remaining
+blocks are skipped by a ``lax.cond``: U = 0 then stays 0 and b = h, so the skipped outputs are
+exactly those a computed block would give.
 Each block is a ``jax.checkpoint``, so reverse mode stores one profile per block rather than one
 per step and recomputes a block's steps on the way back.
 
@@ -49,85 +71,95 @@ the tests and ``docs/validation.md``.
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxflow._pytree import along
+from jaxflow.grid import Grid
 from jaxflow.observables import (
     BATCHED_INTERFACES,
-    cell_centres,
     locate_crossing,
     lowest_interface,
     resolved_curvature,
 )
 from jaxflow.solution import Solution
+from jaxflow.timegrid import blocks_needed, time_step
+
+class Aux(NamedTuple):
+    """What a step needs besides U, prepared once per run from the scene (and differentiated
+    along with it): dt [s], dZ [m], the face depths h - Z_{j+1/2} [m], the cell centres [m], the
+    source when it does not change in time (scalar or per cell, else None), and the implicit
+    step's factorisation (r, pivots, multipliers) or None."""
+
+    dt: object
+    dz: object
+    depth: object
+    Z: object
+    S: object
+    implicit: object
 
 
-def snapshot_slots(plan):
-    """Static bookkeeping for the profiles U^n at plan.snapshot_times.
+def _source_now(scene, aux, t):
+    """S at time t on the cells: the prepared value, or the source evaluated at t."""
+    if aux.S is not None:
+        return aux.S
+    Z = aux.Z if scene.source.depth_dependent else 0.0
+    return scene.source_at(t, Z)
 
-    Returns ((positions, targets), (rows_lo, rows_hi), weights, n_rows, initial_row). Block j
-    hands on the profiles after its steps positions[j] (in-block indices, shape (n_blocks, S)) to
-    the rows targets[j] of a buffer of n_rows rows; the last row is a scratch row taking what no
-    snapshot needs. U^0 goes into row ``initial_row`` (or none, -1). The quantity at snapshot k is
-    (1 - w_k) row[lo_k] + w_k row[hi_k], linear in time between the two steps around t_k.
+
+def prepare(scene, plan, dtype):
+    """:class:`Aux` of a run (see there)."""
+    grid = Grid(scene.h, plan.nz)
+    dt_cfl = time_step(scene, plan.courant, plan.t_end, plan.nz)
+    # a plan too short for these parameters is stretched to reach t_end, at a larger courant
+    # number (reported in the solution; simulate() refuses it eagerly)
+    dt = jnp.maximum(dt_cfl, plan.t_end * (1.0 + 1e-9) / plan.n_steps)
+    Z = grid.centres(dtype)
+    if scene.constant_source:
+        S = scene.source_term
+    elif not scene.source.time_dependent:
+        S = scene.source_at(0.0, Z if scene.source.depth_dependent else 0.0)
+    else:
+        S = None
+    implicit = None
+    if plan.stepping == "implicit":
+        # r = nu dt / dZ^2 is courant / 2 where the CFL step is taken: written so, its derivative
+        # is exactly 0 rather than the difference of two large terms
+        r = jnp.where(dt == dt_cfl, 0.5 * plan.courant + 0.0 * dt,
+                      scene.rheology.nu * dt / grid.dz**2)
+        implicit = (r, *implicit_pivots(r, plan.nz, r.dtype))
+    return Aux(dt, grid.dz, grid.face_depths(dtype), Z, S, implicit)
+
+
+def explicit_step(X, n, scene, aux, tangents=None):
+    """U^n -> U^{n+1/2} of eq. (29)/(43) for any rheology, on the rows of X (1 + P, nz).
+
+    Row 0 is U^n; when ``tangents`` = (scene derivatives, aux derivatives) along P directions is
+    given, rows 1..P are the derivatives of U^n, advanced by the same stencil in one fused
+    expression with the flux linearised about row 0 (and the step dt's own derivative, which the
+    CFL step (30) takes from the viscosity). Row 0 alone runs as a one-dimensional array, which
+    XLA compiles to a faster loop than a (1, nz) one. n: the step number (U^n is at t = n dt).
     """
-    N, dt, K = plan.n_steps, plan.dt, plan.block
-    ts = np.asarray(plan.snapshot_times, dtype=float)
-    lo = np.minimum(np.floor(ts / dt).astype(int), N - 1)
-    w = np.clip(ts / dt - lo, 0.0, 1.0)
-    needed = sorted(set(lo.tolist()) | set((lo + 1).tolist()))
-    row = {n: r for r, n in enumerate(needed)}
-    scratch = len(needed)
-    per_block = {}  # U^n is the profile after step n - 1, in block (n - 1) // K
-    for n in needed:
-        if n >= 1:
-            per_block.setdefault((n - 1) // K, []).append(n)
-    S = max([1, *(len(v) for v in per_block.values())])
-    positions = np.zeros((N // K, S), dtype=np.int32)
-    targets = np.full((N // K, S), scratch, dtype=np.int32)
-    for j, steps in per_block.items():
-        positions[j, :len(steps)] = [(n - 1) % K for n in steps]
-        targets[j, :len(steps)] = [row[n] for n in steps]
-    rows_lo = np.array([row[n] for n in lo], dtype=np.int32)
-    rows_hi = np.array([row[n + 1] for n in lo], dtype=np.int32)
-    return (positions, targets), (rows_lo, rows_hi), w, scratch + 1, row.get(0, -1)
+    dz, depth, dt = aux.dz, aux.depth, aux.dt
+    if tangents is None:
+        U = X[0]
+        ghost = jnp.concatenate([-U[:1], U, U[-1:]])
+        phi = scene.rheology.flux(jnp.diff(ghost) / dz, depth, scene)
+        return (U + dt * (jnp.diff(phi) / dz - _source_now(scene, aux, n * dt)))[None]
+    ghost = jnp.concatenate([-X[:, :1], X, X[:, -1:]], axis=1)
+    G = jnp.diff(ghost, axis=1) / dz
 
-
-def explicit_step(nz, dt):
-    """(prepare, step): U^n -> U^{n+1/2} of eq. (29)/(43), for any rheology.
-
-    prepare(scene) gives the quantities a step needs besides U (dZ, and the depth h - Z of the
-    faces). step(X, scene, aux, tangents) advances the rows of X (1 + P, nz): U^n in row 0 and, when
-    ``tangents`` = (scene derivatives, aux derivatives) along P directions is given, the P
-    derivatives of U^n below it. The step is affine in U but for the flux, so every row goes
-    through the same stencil, in one fused expression, with the flux linearised about row 0. h is
-    held fixed (the derivatives of dZ and of the depth are not used; no campaign frees h). Row 0
-    alone runs as a one-dimensional array, which XLA compiles to a faster loop than a (1, nz) one.
-    """
-    def prepare(scene):
-        dz = scene.h / nz
-        return dz, scene.h - jnp.arange(nz + 1, dtype=dz.dtype) * dz
-
-    def step(X, scene, aux, tangents=None):
-        dz, depth = aux
-        if tangents is None:
-            U = X[0]
-            ghost = jnp.concatenate([-U[:1], U, U[-1:]])
-            phi = scene.rheology.flux(jnp.diff(ghost) / dz, depth, scene)
-            return (U + dt * (jnp.diff(phi) / dz - scene.source_term))[None]
-        ghost = jnp.concatenate([-X[:, :1], X, X[:, -1:]], axis=1)
-        G = jnp.diff(ghost, axis=1) / dz
-
-        def flux_and_source(G0, scene):
-            return scene.rheology.flux(G0, depth, scene), scene.source_term
-        (phi, S), dots = along(flux_and_source, (G[0], scene), (G[1:], tangents[0]))
-        phi = jnp.concatenate([phi[None], dots[0]])
-        S = jnp.concatenate([S[None], dots[1]])
-        return X + dt * (jnp.diff(phi, axis=1) / dz - S[:, None])
-    return prepare, step
+    def flux_and_source(G0, scene, aux):
+        return scene.rheology.flux(G0, depth, scene), _source_now(scene, aux, n * aux.dt)
+    (phi, S), (dphi, dS) = along(flux_and_source, (G[0], scene, aux), (G[1:], *tangents))
+    rate = jnp.diff(phi) / dz - S
+    drate = jnp.diff(dphi, axis=1) / dz - jnp.reshape(dS, (dS.shape[0], -1))
+    ddt = tangents[1].dt
+    return jnp.concatenate([(X[0] + dt * rate)[None],
+                            X[1:] + dt * drate + ddt[:, None] * rate[None]])
 
 
 def _linear_recurrence(a, c, reverse):
@@ -171,32 +203,23 @@ def implicit_pivots(r, nz, dtype):
     return d, alpha
 
 
-def implicit_step(nz, dt):
-    """(prepare, step) for the backward-Euler obstacle step of the module doc (constant nu).
-
-    step(X, scene, aux, tangents) as for :func:`explicit_step`; the derivative rows are those of
-    ``jax.jvp`` of the step of row 0.
-    """
-    def prepare(scene):
-        r = scene.rheology.nu * dt / (scene.h / nz) ** 2
-        return (r, *implicit_pivots(r, nz, r.dtype))
-
+def implicit_step(X, n, scene, aux, tangents=None):
+    """The backward-Euler obstacle step of the module doc (constant nu), on the rows of X as for
+    :func:`explicit_step`; the derivative rows are those of ``jax.jvp`` of the step of row 0."""
     def one(U, scene, aux):
-        r, d, alpha = aux
-        f = U - dt * scene.source_term
+        r, d, alpha = aux.implicit
+        f = U - aux.dt * _source_now(scene, aux, n * aux.dt)
         beta = _linear_recurrence(r / d, f / d, reverse=True)  # beta_j = (f_j + r beta_{j+1}) / d_j
         U_next = _projected_recurrence(alpha, beta)  # U_j = max(alpha_j U_{j-1} + beta_j, 0)
         return jnp.where(U_next > 0.0, U_next, jnp.minimum(f, 0.0))
 
-    def step(X, scene, aux, tangents=None):
-        V, dots = along(one, (X[0], scene, aux), None if tangents is None else (X[1:], *tangents))
-        return V[None] if dots is None else jnp.concatenate([V[None], dots])
-    return prepare, step
+    V, dots = along(one, (X[0], scene, aux), None if tangents is None else (X[1:], *tangents))
+    return V[None] if dots is None else jnp.concatenate([V[None], dots])
 
 
 @functools.partial(jax.jit, static_argnames="plan")
 def solve(scene, plan):
-    """Run the projection scheme for ``plan.n_steps`` steps of ``plan.dt``; see the module doc."""
+    """Run the projection scheme to ``plan.t_end``; see the module doc."""
     return _run(scene, None, plan)[0]
 
 
@@ -205,160 +228,206 @@ def solve_jvp(scene, tangents, plan):
     """:func:`solve` and its derivatives along P directions in parameter space, in forward mode.
 
     tangents: a Scene whose leaves carry a leading axis P, the derivatives of the scene's leaves
-    along each direction (h is held fixed: its derivatives must be zero). Returns (Solution, a
-    Solution of derivatives with a leading axis P). Equal to ``jax.jvp`` of :func:`solve` along
-    each direction, but the derivatives ride in the same arrays as U through the steps.
+    along each direction. Returns (Solution, a Solution of derivatives with a leading axis P).
+    Equal to ``jax.jvp`` of :func:`solve` along each direction, but the derivatives ride in the
+    same arrays as U through the steps.
     """
     return _run(scene, tangents, plan)
+
+
+def _needed_steps(times, dt, n_last):
+    """Step numbers (lo, lo + 1) around each time: U at t is interpolated between them."""
+    lo = jnp.clip(jnp.floor(times / dt), 0, n_last - 1).astype(jnp.int32)
+    return jnp.concatenate([lo, lo + 1]), lo
 
 
 def _run(scene, tangents, plan):
     dtype = jnp.dtype(plan.dtype)
     cast = functools.partial(jax.tree_util.tree_map, lambda x: jnp.asarray(x, dtype))
     scene = cast(scene)
-    dscene = None if tangents is None else (cast(tangents),)
-    nz, dt, every, K = plan.nz, plan.dt, plan.record_every, plan.block
+    dscene = None if tangents is None else cast(tangents)
+    nz, every, K = plan.nz, plan.record_every, plan.block
+    n_blocks = plan.n_steps // K
     interface = BATCHED_INTERFACES[plan.interface]
-    prepare, step = (implicit_step if plan.stepping == "implicit" else explicit_step)(nz, dt)
-    aux, daux = along(prepare, (scene,), dscene)
-    step_tangents = None if tangents is None else (dscene[0], daux)
+    step = implicit_step if plan.stepping == "implicit" else explicit_step
 
-    def body(X, _):
-        V = step(X, scene, aux, step_tangents)
-        return jnp.where(V[:1] > 0.0, V, 0.0), V
+    aux, daux = along(lambda scene: prepare(scene, plan, dtype), (scene,),
+                      None if dscene is None else (dscene,))
+    step_tangents = None if tangents is None else (dscene, daux)
+    dt0 = jax.lax.stop_gradient(aux.dt)
+    n_run = blocks_needed(plan.t_end, K, dt0)  # blocks this evaluation needs (<= n_blocks)
 
-    def locate_interfaces(U, C0, scene):
-        """b of each row of U; b = 0 when S <= 0 (no static layer, eq. 11)."""
-        flowing = scene.source_term > 0.0
+    profile_times = jnp.asarray(plan.snapshot_times, dtype)
+    sample_times = jnp.asarray(tuple(plan.snapshot_times) + tuple(plan.sample_times), dtype)
+    need_p, lo_p = _needed_steps(profile_times, dt0, n_run * K)
+    need_b, lo_b = _needed_steps(sample_times, dt0, n_run * K)
+
+    def source_min(scene, t):
+        return scene.source.future_minimum(scene, t)
+
+    def curvature(scene, aux, b_prev, times):
+        """(C0, S at the interface) of each row: C0 of eq. (32) from S at the interface recorded
+        at the end of the previous block (or at the bed, if S there is larger and positive)."""
+        h = scene.h
+        S_b = scene.source_at(times, b_prev)
+        S_i = jnp.where(S_b > 0.0, S_b, scene.source_at(times, 0.0))
+        flowing = S_i > 0.0
+        shear0 = scene.profile.interface_shear(scene.b0, h)
+        C0 = scene.rheology.interface_curvature(scene, jnp.maximum(h - b_prev, aux.dz),
+                                                jnp.where(flowing, S_i, 1.0))
+        return resolved_curvature(C0, shear0, aux.dz), flowing
+
+    def locate(U, C0, flowing, scene):
+        """b of each row of U; b = 0 where S <= 0 at the bed (no static layer, eq. 11)."""
         return jnp.where(flowing, interface(U, scene.h, jnp.where(flowing, C0, 1.0)), 0.0)
 
-    (positions, targets), (rows_lo, rows_hi), w, n_rows, initial_row = snapshot_slots(plan)
-    n_blocks, n_write = positions.shape
-    step_in_block = jnp.arange(K, dtype=dtype)
+    def body(i, scene, aux):
+        def advance(X, k):
+            V = step(X, i * K + k, scene, aux, step_tangents)
+            return jnp.where(V[:1] > 0.0, V, 0.0), V
+        return advance
 
-    def curvature(scene, b_prev):
-        """C0 of the block, at the interface recorded at the end of the previous block."""
-        h = scene.h
-        dz = h / nz
-        shear0 = scene.profile.interface_shear(scene.b0, h)
-        return resolved_curvature(
-            scene.rheology.interface_curvature(scene, jnp.maximum(h - b_prev, dz)), shear0, dz)
-
-    def observe(state, V, scene, i, where):
-        """The block's stop, b records and the profiles after its steps ``where`` (for the
-        snapshots, with the block's C0), from its K profiles V before the projection."""
+    def observe(state, V, scene, aux, i, pos_p, pos_b, holds):
+        """The block's stop, b records, samples and profiles, from its K profiles V before the
+        projection (the profile after step k is max(V[k], 0))."""
         m0, t_stop, b_prev = state
+        dt = aux.dt
         m1 = jnp.max(jax.lax.stop_gradient(V), axis=1)  # to find the stop; its derivative is
         m_before = jnp.concatenate([m0[None], jnp.maximum(m1[:-1], 0.0)])  # that of the maxima
         stops = (m_before > 0.0) & (m1 <= 0.0)  # of the two profiles around it, taken below
-        k = jnp.argmax(stops)
+        k = K - 1 - jnp.argmax(stops[::-1])  # the last one: the layer may start again (S < 0)
         before = jnp.where(k > 0, jnp.maximum(jnp.max(V[jnp.maximum(k - 1, 0)]), 0.0), m0)
-        crossing = locate_crossing((i * K + step_in_block[k]) * dt, dt, before, jnp.max(V[k]))
-        t_stop = jnp.where(jnp.isinf(t_stop) & jnp.any(stops), crossing, t_stop)
-        C0 = curvature(scene, b_prev)
-        b = locate_interfaces(jnp.maximum(V[every - 1::every], 0.0), C0, scene)
-        return ((jnp.maximum(jnp.max(V[-1]), 0.0), t_stop, b[-1]),
-                (b, jnp.maximum(V[where], 0.0), C0))
+        crossing = locate_crossing((i * K + k) * dt, dt, before, jnp.max(V[k]))
+        at_rest = m1[-1] <= 0.0
+        t_stop = jnp.where(at_rest, jnp.where(jnp.any(stops), crossing, t_stop), jnp.inf)
+        U = jnp.maximum(V, 0.0)
+        times = (i * K + jnp.arange(1, K + 1, dtype=dtype)) * dt
+        C0, flowing = curvature(scene, aux, b_prev, times)
+        rec = slice(every - 1, None, every)
+        b_rec = locate(U[rec], C0[rec], flowing[rec], scene)
+        b_all = jax.lax.cond(holds, lambda U: locate(U, C0, flowing, scene),
+                             lambda U: jnp.zeros(K, dtype), U)
+        return ((jnp.maximum(jnp.max(V[-1]), 0.0), t_stop, b_rec[-1]),
+                (b_rec, U[pos_p], b_all[pos_b]))
 
-    def observe_end(state, U_end, scene):
-        """:func:`observe` for a block without a stop or a snapshot, recording b at its end only."""
+    def observe_end(state, U_end, scene, aux, i):
+        """:func:`observe` for a block without a stop or an observation inside it: b at its end."""
         m0, t_stop, b_prev = state
-        C0 = curvature(scene, b_prev)
-        b = locate_interfaces(U_end[None], C0, scene)
-        return (jnp.max(U_end), t_stop, b[-1]), (b, jnp.zeros((n_write, nz), dtype), C0)
+        t = ((i + 1) * K) * aux.dt
+        C0, flowing = curvature(scene, aux, b_prev, t[None])
+        b = locate(U_end[None], C0, flowing, scene)
+        moving = jnp.max(U_end) > 0.0
+        return ((jnp.max(U_end), jnp.where(moving, jnp.inf, t_stop), b[-1]),
+                (b, jnp.zeros((need_p.shape[0], nz), dtype), jnp.zeros(need_b.shape[0], dtype)))
 
-    def full_block(carry, where):
-        X, state, dstate, i = carry
-        X_end, V = jax.lax.scan(body, X, None, length=K)
+    def tangents_of(dstate, *extra):
+        return None if tangents is None else (dstate, *extra, dscene, daux)
+
+    def full_block(core, pos_p, pos_b, holds):
+        X, state, dstate, i = core
+        X_end, V = jax.lax.scan(body(i, scene, aux), X, jnp.arange(K, dtype=dtype))
         (state, out), dots = along(
-            lambda state, V, scene: observe(state, V, scene, i, where), (state, V[:, 0], scene),
-            None if tangents is None else (dstate, jnp.moveaxis(V[:, 1:], 1, 0), dscene[0]))
+            lambda state, V, scene, aux: observe(state, V, scene, aux, i, pos_p, pos_b, holds),
+            (state, V[:, 0], scene, aux), tangents_of(dstate, jnp.moveaxis(V[:, 1:], 1, 0)))
         dstate, dout = (None, None) if dots is None else dots
         return (X_end, state, dstate, i + 1), (out, dout)
 
-    def quiet_block(carry, where, X_end):
-        """A block without a snapshot, a record inside it or the stop: its last profile alone."""
-        _, state, dstate, i = carry
-        (state, out), dots = along(observe_end, (state, X_end[0], scene),
-                                   None if tangents is None else (dstate, X_end[1:], dscene[0]))
+    def quiet_block(core, X_end):
+        """A block without an observation or the stop inside it: its last profile alone."""
+        _, state, dstate, i = core
+        (state, out), dots = along(lambda state, U, scene, aux: observe_end(state, U, scene, aux,
+                                                                            i),
+                                   (state, X_end[0], scene, aux), tangents_of(dstate, X_end[1:]))
         dstate, dout = (None, None) if dots is None else dots
         return (X_end, state, dstate, i + 1), (out, dout)
 
     @jax.checkpoint
-    def run_block(carry, where, snapshot):
+    def run_block(core, pos_p, pos_b, holds):
         """One block of K steps: the observables of every step are formed only where needed (b
-        recorded within the block, a snapshot, the stop). Otherwise the steps keep only the last
-        profile; a block where the layer turns out to have stopped is run again in full."""
+        recorded within the block, an observation time, the stop). Otherwise the steps keep only
+        the last profile; a block where the layer turns out to have stopped is run again in full."""
         if every < K:
-            return full_block(carry, where)
-        X, state = carry[:2]
-        X_end = jax.lax.cond(snapshot, lambda X: X, lambda X: jax.lax.scan(
-            lambda X, _: (body(X, _)[0], None), X, None, length=K)[0], X)
+            return full_block(core, pos_p, pos_b, holds)
+        X, state, _, i = core
+        X_end = jax.lax.cond(holds, lambda X: X, lambda X: jax.lax.scan(
+            lambda X, k: (body(i, scene, aux)(X, k)[0], None), X,
+            jnp.arange(K, dtype=dtype))[0], X)
         stopped = (state[0] > 0.0) & (jnp.max(X_end[0]) <= 0.0)
-        return jax.lax.cond(snapshot | stopped, lambda carry, where, _: full_block(carry, where),
-                            quiet_block, carry, where, X_end)
+        return jax.lax.cond(holds | stopped,
+                            lambda core, X_end: full_block(core, pos_p, pos_b, holds),
+                            quiet_block, core, X_end)
 
-    def skip_block(carry, where, snapshot):
-        """A block after the stop: U = 0, so b = h and the profiles are 0 (b = h for any C0)."""
-        X, state, dstate, i = carry
-        out = (jnp.full(K // every, scene.h, dtype), jnp.zeros((n_write, nz), dtype),
-               jnp.ones((), dtype))
-        dout = None if tangents is None else jax.tree_util.tree_map(
-            lambda x: jnp.zeros((X.shape[0] - 1, *x.shape), dtype), out)
+    def skip_block(core, pos_p, pos_b, holds):
+        """A block after the stop (S >= 0 from now on, so U = 0 stays 0 and b = h) or past the
+        end this evaluation needs: nothing computed, b held."""
+        X, state, dstate, i = core
+        out = (jnp.full(K // every, state[2], dtype), jnp.zeros((need_p.shape[0], nz), dtype),
+               jnp.full(need_b.shape[0], state[2], dtype))
+        P = X.shape[0] - 1
+        dout = None if tangents is None else (
+            jnp.broadcast_to(dstate[2][:, None], (P, K // every)),
+            jnp.zeros((P, *out[1].shape), dtype),
+            jnp.broadcast_to(dstate[2][:, None], (P, need_b.shape[0])))
         return (X, state, dstate, i + 1), (out, dout)
 
-    def block(carry, xs):
-        carry, buf, dbuf = carry
-        where, rows, snapshot = xs
+    def block(carry, _):
+        core, bufs, dbufs = carry
+        i, t_stop = core[3], core[1][1]
+        pos_p, pos_b = need_p - 1 - (i * K).astype(jnp.int32), need_b - 1 - (i * K).astype(
+            jnp.int32)
+        in_p = (need_p >= 1) & (pos_p >= 0) & (pos_p < K)
+        in_b = (need_b >= 1) & (pos_b >= 0) & (pos_b < K)
+        pos_p, pos_b = jnp.clip(pos_p, 0, K - 1), jnp.clip(pos_b, 0, K - 1)
+        holds = jnp.any(in_b)  # profile times are sample times too
+        skip = i >= n_run
         if plan.stop_early:
-            carry, (out, dout) = jax.lax.cond(jnp.isfinite(carry[1][1]), skip_block, run_block,
-                                              carry, where, snapshot)
-        else:
-            carry, (out, dout) = run_block(carry, where, snapshot)
-        b, profiles, C0 = out
+            skip = skip | (jnp.isfinite(t_stop) & (source_min(scene, i * K * dt0) >= 0.0))
+        core, (out, dout) = jax.lax.cond(skip, skip_block, run_block, core, pos_p, pos_b, holds)
+        b, rows, samples = out
 
-        def write(bufs):  # outside the conditionals above, so that the buffer is updated in place
-            (U, curvatures), dbuf = bufs
+        def write(bufs, dbufs):  # outside the conditionals, so that buffers update in place
+            bufs = (jnp.where(in_p[:, None], rows, bufs[0]), jnp.where(in_b, samples, bufs[1]))
             if dout is not None:
-                dbuf = (dbuf[0].at[:, rows].set(dout[1]), dbuf[1].at[:, rows].set(dout[2][:, None]))
-            return (U.at[rows].set(profiles), curvatures.at[rows].set(C0)), dbuf
-        buf, dbuf = jax.lax.cond(snapshot, write, lambda bufs: bufs, (buf, dbuf))
-        return (carry, buf, dbuf), (b, None if dout is None else dout[0])
+                dbufs = (jnp.where(in_p[None, :, None], dout[1], dbufs[0]),
+                         jnp.where(in_b[None], dout[2], dbufs[1]))
+            return bufs, dbufs
+        bufs, dbufs = jax.lax.cond(holds, write, lambda *b: b, bufs, dbufs)
+        return (core, bufs, dbufs), (b, None if dout is None else dout[0])
 
-    def start(scene):
-        U0 = scene.initial_velocity(cell_centres(scene.h, nz, dtype))
+    def start(scene, aux):
+        U0 = scene.initial_velocity(aux.Z)
         # A flowing layer thinner than half a cell leaves every sampled U^0 at 0: at rest from
-        # t = 0. Rows never written are steps skipped after the stop: U = 0 there.
-        at_rest = (jnp.max(U0) <= 0.0) & (scene.source_term > 0.0)
-        rows = jnp.zeros((n_rows, nz), dtype)
-        if initial_row >= 0:
-            rows = rows.at[initial_row].set(U0)
+        # t = 0 (until S turns negative, if it does).
+        at_rest = (jnp.max(U0) <= 0.0) & (scene.source_at(0.0, scene.h) > 0.0)
+        rows = jnp.where((need_p == 0)[:, None], U0[None], 0.0)
+        samples = jnp.where(need_b == 0, scene.b0, scene.h)  # never written: after the stop
         return U0, (jnp.max(U0), jnp.where(at_rest, 0.0, jnp.inf).astype(dtype), scene.b0), (
-            rows, jnp.ones(n_rows, dtype))
+            rows, samples)
 
-    (U0, state, buf), dots = along(start, (scene,), dscene)
+    (U0, state, bufs), dots = along(start, (scene, aux), None if tangents is None else (
+        dscene, daux))
     X = U0[None] if dots is None else jnp.concatenate([U0[None], dots[0]])
-    dstate, dbuf = (None, None) if dots is None else dots[1:]
-    carry = ((X, state, dstate, jnp.zeros((), dtype)), buf, dbuf)
-    snapshot = np.any(targets < n_rows - 1, axis=1)  # the blocks a snapshot needs
-    xs = (jnp.asarray(positions), jnp.asarray(targets), jnp.asarray(snapshot))
-    ((_, state, dstate, _), buf, dbuf), (b, db) = jax.lax.scan(block, carry, xs)
+    dstate, dbufs = (None, None) if dots is None else dots[1:]
+    carry = ((X, state, dstate, jnp.zeros((), dtype)), bufs, dbufs)
+    ((_, state, dstate, _), bufs, dbufs), (b, db) = jax.lax.scan(block, carry, None,
+                                                                 length=n_blocks)
 
-    def finish(t_stop, buf, b, scene):
-        rows, curvatures = buf
-        h = scene.h
+    def finish(t_stop, bufs, b, scene, aux):
+        rows, samples = bufs
+        dt = aux.dt
         t = jnp.arange(plan.n_records + 1, dtype=dtype) * (dt * every)
         b = jnp.concatenate([scene.b0[None], b.reshape(-1)])  # the initial interface is exact
         t_c, b_min = lowest_interface(t, b)
-        b_rows = jax.vmap(lambda U, C0: locate_interfaces(U[None], C0, scene)[0])(rows, curvatures)
-        if initial_row >= 0:
-            b_rows = b_rows.at[initial_row].set(scene.b0)
-        wk = jnp.asarray(w, dtype)
+        w_p = jnp.clip(profile_times / dt - lo_p, 0.0, 1.0)
+        w_b = jnp.clip(sample_times / dt - lo_b, 0.0, 1.0)
+        n_p, n_b = lo_p.shape[0], lo_b.shape[0]
+        b_at = (1.0 - w_b) * samples[:n_b] + w_b * samples[n_b:]
         return Solution(
-            t=t, b=b, t_stop=t_stop, t_c=t_c, b_min=b_min, Z=cell_centres(h, nz, dtype),
-            snapshot_times=jnp.asarray(plan.snapshot_times, dtype),
-            U=(1.0 - wk[:, None]) * rows[rows_lo] + wk[:, None] * rows[rows_hi],
-            snapshot_b=(1.0 - wk) * b_rows[rows_lo] + wk * b_rows[rows_hi],
-            courant=2.0 * scene.rheology.viscosity_bound(scene) * dt / (h / nz) ** 2, plan=plan)
-    return along(finish, (state[1], buf, b, scene), None if tangents is None else (
-        dstate[1], dbuf, jnp.moveaxis(db, 1, 0), dscene[0]))
+            t=t, b=b, t_stop=t_stop, t_c=t_c, b_min=b_min, Z=aux.Z,
+            snapshot_times=profile_times,
+            U=(1.0 - w_p[:, None]) * rows[:n_p] + w_p[:, None] * rows[n_p:],
+            snapshot_b=b_at[:n_p],
+            courant=2.0 * scene.rheology.viscosity_bound(scene) * dt / aux.dz**2, plan=plan,
+            sample_times=sample_times[n_p:], sample_b=b_at[n_p:], dt=dt)
+    return along(finish, (state[1], bufs, b, scene, aux), None if tangents is None else (
+        dstate[1], dbufs, jnp.moveaxis(db, 1, 0), dscene, daux))
