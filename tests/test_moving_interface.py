@@ -1,5 +1,6 @@
 """The moving-interface scheme (section 4.1): convergence, agreement with the projection scheme,
-and its two ends (the stop, and the interface on the bed)."""
+its two ends (the stop, and the interface on the bed), and its time steps: bounded by its own
+limits whatever dt_max (issue 15, defect 5), with an honest Courant number."""
 
 import numpy as np
 import pytest
@@ -24,8 +25,8 @@ def test_grid_convergence_is_first_order(grids, record_property):
     # U = dU/dY = 0 at Y = 0; the fitted order in dY must therefore be about 1. Window [0.7, 1.4]:
     # a second-order result would mean the test is not measuring what it claims, below 0.7 the
     # scheme would be losing consistency. dt_max = 2e-5 s keeps the time error (about 2e-6 m,
-    # from the time-step study) below the finest grid difference (1.2e-5 m). Measured: 0.86 (b),
-    # 1.10 (t_stop).
+    # from the time-step study) below the finest grid difference (1.2e-5 m). Measured: 0.87 (b),
+    # 1.28 (t_stop; the pairwise orders fall from 1.5 to 1.2, towards 1, with nY).
     ns = sorted(grids)
     t_max = 0.9 * float(grids[400].t_stop)
     db = [rms_on(grids[2 * n].t, grids[2 * n].b, grids[n].t, grids[n].b, t_max) for n in ns[:-1]]
@@ -41,13 +42,15 @@ def test_grid_convergence_is_first_order(grids, record_property):
 def test_time_step_convergence(record_property):
     # Implicit Euler in time (eq. 22), with steps also limited by eq. (25) where b' is large:
     # halving dt_max must shrink the change in t_stop at an order near 1 (window [0.6, 1.4]);
-    # measured 0.86. The b(t) differences shrink more slowly (0.5) because part of the run is
-    # CFL-limited and does not refine with dt_max; they must still decrease.
+    # measured 0.88. The b(t) differences shrink more slowly (0.64) because part of the run is
+    # CFL-limited and does not refine with dt_max; they must still decrease. The ladder stays
+    # below the first-step bound of the scheme ((0.9 (h - b0) dY)^2 / nu = 3.6e-4 s at nY = 100,
+    # see the module doc), above which dt_max no longer sets the first step.
     scene = viscous()
-    dts = (8e-4, 4e-4, 2e-4, 1e-4)
+    dts = (3.2e-4, 1.6e-4, 8e-5, 4e-5)
     sols = {d: jf.simulate(scene, scheme="moving-interface", nz=100, dt_max=d)
-            for d in (*dts, 5e-5)}
-    t_max = 0.9 * float(sols[5e-5].t_stop)
+            for d in (*dts, 2e-5)}
+    t_max = 0.9 * float(sols[2e-5].t_stop)
     db = [rms_on(sols[d / 2].t, sols[d / 2].b, sols[d].t, sols[d].b, t_max) for d in dts]
     dtst = [abs(float(sols[d].t_stop) - float(sols[d / 2].t_stop)) for d in dts]
     order_t = -fitted_order(dts, dtst)
@@ -110,3 +113,68 @@ def test_a_layer_thinner_than_a_cell_still_takes_time_to_stop():
     sol = jf.simulate(scene, scheme="moving-interface", nz=200)
     bound = float(jf.analytic.stopping_time(scene))
     assert 0.0 < float(sol.t_stop) <= bound * (1 + 1e-12)
+
+
+def honest_courant(sol, h, nY):
+    """max over the steps taken of |b^{n+1} - b^n| / ((h - b^n) dY), eq. (25), recomputed from the
+    recorded b(t). The final step of a run that stopped jumps b to h by construction (the
+    scheme's module doc) and is left out."""
+    b = np.asarray(sol.b)
+    c = np.abs(np.diff(b)) / ((h - b[:-1]) / nY)
+    return c[:-1].max() if np.isfinite(float(sol.t_stop)) else c.max()
+
+
+@pytest.fixture(scope="module")
+def reference_22():
+    """The paper's step, dt_max = 1e-4 s, at nY = 200 (theta = 22 deg, nu = 5e-5)."""
+    return jf.simulate(viscous(), scheme="moving-interface", nz=200, dt_max=1e-4)
+
+
+@pytest.mark.parametrize("dt_max", [10.0, 0.1])
+def test_a_large_dt_max_is_bounded_by_the_scheme_s_own_limits(dt_max, reference_22):
+    # Issue 15, defect 5. Before the fix, dt_max = 10 took one step (t_stop = 1.376 s, b_min = b0,
+    # courant reported 0) and dt_max = 0.1 gave t_c = 0.123 s (0.064 s here) with courant 17.9.
+    # Now no step exceeds the interface-crossing bound cfl dY (h - b) alpha / S <= cfl dY h
+    # alpha / S (alpha = U0(h)/(h - b0)), 8.3e-3 s, and every step taken obeys (25).
+    # Tolerances: the scheme is first order in dt with a t_stop error of K dt, K = 0.56-0.84
+    # (t_stop(dt) - t_stop(dt/2) over dt in [5e-5, 1.6e-3], nY = 200); K = 1 at the largest
+    # allowed step bounds the error of t_stop and t_c (measured 2.0e-3 and 1.6e-3 s, both
+    # cases). b_min within one mapped cell (h - b0) dY = 7.5e-5 m (measured 2.8e-5 m).
+    scene = viscous()
+    sol = jf.simulate(scene, scheme="moving-interface", nz=200, dt_max=dt_max)
+    S, alpha = float(scene.source_term), float(scene.surface_velocity) / (0.02 - 0.005)
+    dt_bound = 0.9 * 0.02 / 200 * alpha / S
+    steps = np.diff(np.asarray(sol.t))
+    assert steps.size > 1 and steps.max() <= dt_bound * (1 + 1e-12)
+    assert abs(float(sol.t_stop) - float(reference_22.t_stop)) <= 1.0 * dt_bound
+    assert abs(float(sol.t_c) - float(reference_22.t_c)) <= 1.0 * dt_bound
+    assert abs(float(sol.b_min) - float(reference_22.b_min)) <= 0.015 / 200
+
+
+@pytest.mark.parametrize("dt_max", [1e-4, 10.0, 0.1])
+def test_the_reported_courant_number_is_the_largest_taken_and_obeys_25(dt_max):
+    # Solution.courant must be what the recorded b(t) shows (the same numbers: round-off,
+    # 1e-12 relative), the first step included, and at most 1 (eq. 25: a step breaking it is
+    # redone). Before the fix: 1.47 at dt_max = 1e-4 (the second step), 17.9 at dt_max = 0.1,
+    # and 0 at dt_max = 10 (one step). Above 0.5: the end of every run is limited by (25) at
+    # cfl = 0.9 (measured 0.9994), so a smaller report would hide steps.
+    sol = jf.simulate(viscous(), scheme="moving-interface", nz=200, dt_max=dt_max)
+    np.testing.assert_allclose(float(sol.courant), honest_courant(sol, 0.02, 200), rtol=1e-12)
+    assert 0.5 < float(sol.courant) <= 1.0
+
+
+def test_a_layer_a_hundred_times_thinner_than_the_viscous_length():
+    # Issue 15, defect 5: h = 1e-4 m, b0 = 5e-5 m, 1/90 of l = nu alpha1 / S (eq. 34); viscosity
+    # crosses the flowing layer in (h - b0)^2 / nu = 5e-5 s. Before the fix the first step of
+    # 1e-4 s moved b by 176 mapped cells (t_stop 2.74e-4 s, 8% off). Now every step obeys (25),
+    # and t_stop agrees with the projection scheme (nz = 100, converged to 4e-5 relative against
+    # nz = 200). Tolerance 2%: the moving-interface scheme is first order in dY, its t_stop at
+    # nY = 200, 400, 800, 1600 is 2.551, 2.544, 2.541, 2.539e-4 s, 0.55% above the limit at
+    # nY = 200; 2% is below the error before the fix (8%).
+    scene = jf.Scene.from_degrees(22.0, 26.0, h=1e-4, b0=5e-5,
+                                  rheology=jf.ConstantViscosity(5e-5))
+    mi = jf.simulate(scene, scheme="moving-interface", nz=200)
+    pr = jf.simulate(scene, scheme="projection", nz=100, t_end=1e-3)
+    assert float(mi.courant) <= 1.0
+    np.testing.assert_allclose(float(mi.courant), honest_courant(mi, 1e-4, 200), rtol=1e-12)
+    assert abs(float(mi.t_stop) / float(pr.t_stop) - 1.0) < 0.02
