@@ -13,14 +13,14 @@ Every member answers, for a scene (angles, h, g) and times t [s], heights Z [m]:
   solution (:mod:`jaxflow.analytic`) and by the run-length bound;
 * ``future_minimum(scene, t)``: a lower bound of S(t', Z) over t' >= t and Z in [0, h]. A layer
   at rest stays at rest once this is >= 0, which is what lets a run skip its steps after the stop.
-
 * ``knots(scene)``: the times [s] at which dS/dt may jump (a tabulated series' times); S(., Z)
   is smooth between them;
 
 and declares ``time_dependent`` and ``depth_dependent`` (class constants) so that the schemes plan
 only what a scene needs, ``time_shape`` (how S(., Z) varies between its knots: "affine",
-"monotone_rate" or "general", read by the exact inviscid solution to find every extremum of A), and ``parameters`` (:class:`jaxflow.parameters.Parameter`: name, unit,
-default, valid range) read by the command line, the campaign schema and the fit.
+"monotone_rate" or "general"; the exact inviscid solution reads it to find every extremum of A),
+and ``parameters`` (:class:`jaxflow.parameters.Parameter`: name, unit, default, valid range) read
+by the command line, the campaign schema and the fit.
 
 Sign conventions. Eq. (14): S = g cos(theta) (tan(delta) - tan(theta)). Eq. (49) adds
 g cos(theta) dh/dX, X pointing down the slope: the thickness falls towards the front, dh/dX < 0,
