@@ -12,6 +12,10 @@
 3. Whole calibrations (``jaxflow.calibrate.calibrate``) of the quick-start and Table 1 campaigns,
    both ways, each in a fresh process: wall time (compilation included), and the fitted
    parameters (which must agree).
+4. The time grid that follows the parameters: the quick-start campaign with the viscosity bounds
+   [1e-5, 1e-4] m^2/s (its own) and [1e-6, 1e-3] (a box whose corner needs ten times more
+   steps), same data and start: the misfit's cost per evaluation, whole calibrations in fresh
+   processes, and the fitted values.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import pathlib
 import platform
 import subprocess
 import sys
+import tempfile
 
 import jax
 import numpy as np
@@ -97,6 +102,47 @@ def calibrations(name):
     return out
 
 
+WIDE_BOUNDS = ((1e-5, 1e-4), (1e-6, 1e-3))  # m^2/s: the quick start's, and a box 100x wider
+
+
+def with_nu_bounds(bounds, folder):
+    """The quick-start campaign with other nu bounds, written into ``folder``."""
+    text = (ROOT / "calibration" / "quickstart.toml").read_text()
+    text = text.replace('"../data/synthetic/constant_nu"',
+                        json.dumps(str(ROOT / "data" / "synthetic" / "constant_nu")))
+    text = text.replace("bounds = [1e-5, 1e-4]", f"bounds = [{bounds[0]:g}, {bounds[1]:g}]")
+    path = pathlib.Path(folder) / f"quickstart_nu_{bounds[0]:g}_{bounds[1]:g}.toml"
+    path.write_text(text)
+    return path
+
+
+def time_grid():
+    out = {}
+    with tempfile.TemporaryDirectory() as folder:
+        paths = [with_nu_bounds(b, folder) for b in WIDE_BOUNDS]
+        fns = {}
+        for bounds, path in zip(WIDE_BOUNDS, paths, strict=True):
+            m = Misfit(load_campaign(path))
+            x = m.to_unconstrained(m.initial())
+            value = jax.jit(m.value)
+            key = f"nu in [{bounds[0]:g}, {bounds[1]:g}]"
+            out[key] = {"largest_steps_per_slope": [g["plan"].n_steps for g in m.groups],
+                        "misfit_at_start": float(value(x))}
+            fns[key] = lambda v=value, x=x: jax.block_until_ready(v(x))
+        times = interleaved(fns, REPEATS)
+        for bounds, path in zip(WIDE_BOUNDS, paths, strict=True):
+            key = f"nu in [{bounds[0]:g}, {bounds[1]:g}]"
+            out[key]["misfit_ms"] = 1e3 * times[key]
+            run = subprocess.run([sys.executable, "-c", CALIBRATE, str(path), "1"], check=True,
+                                 capture_output=True, text=True)
+            out[key]["calibration"] = json.loads(run.stdout)
+    keys = list(out)
+    out["wall_time_ratio"] = (out[keys[1]]["calibration"]["wall_time_s"]
+                              / out[keys[0]]["calibration"]["wall_time_s"])
+    out["misfit_time_ratio"] = out[keys[1]]["misfit_ms"] / out[keys[0]]["misfit_ms"]
+    return out
+
+
 def main():
     log = lambda msg: print(msg, file=sys.stderr)  # noqa: E731
     record = {"machine": {"platform": platform.platform(), "jax": jax.__version__,
@@ -109,6 +155,8 @@ def main():
         record[f"misfit {name}"] = misfits(name)
         log(f"run_length: calibrations of {name} ...")
         record[f"calibrate {name}"] = calibrations(name)
+    log("run_length: time grid that follows the parameters ...")
+    record["time grid"] = time_grid()
     docs = ROOT / "docs"
     (docs / "run_length.json").write_text(json.dumps(record, indent=1))
     (docs / "run_length.md").write_text(report(record))
@@ -174,6 +222,22 @@ def report(r):
               "economical programs (blocks that keep only their last profile, besides the full "
               "ones, and the skip after the stop) take longer to compile.",
               ""]
+    g = r["time grid"]
+    keys = [k for k in g if k.startswith("nu in")]
+    lines += ["## A time grid that follows the parameters", "",
+              "The quick-start campaign with two viscosity boxes (same data, same start). The "
+              "plan at the corner of the box fixes only the largest number of steps; each "
+              "evaluation takes the CFL step (30) of the viscosity it evaluates.", "",
+              "| box | largest steps per slope | misfit at start | misfit [ms] | calibration "
+              "[s] | L-BFGS steps | fitted parameters |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
+    for key in keys:
+        e, c = g[key], g[key]["calibration"]
+        shown = ", ".join(f"{k} = {v:.6g}" for k, v in c["parameters"].items())
+        lines.append(f"| {key} | {e['largest_steps_per_slope']} | {e['misfit_at_start']:.10g} | "
+                     f"{e['misfit_ms']:.1f} | {c['wall_time_s']:.1f} | {c['steps']} | {shown} |")
+    lines += ["", f"Ratios (wide box / own box): misfit evaluation {g['misfit_time_ratio']:.2f}, "
+              f"whole calibration {g['wall_time_ratio']:.2f}.", ""]
     return "\n".join(lines)
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -40,14 +41,25 @@ MAX_IMPLICIT_COURANT = 1e6  # 2 nu dt / dZ^2 of an implicit step; beyond, dt is 
 BLOCK_STEPS = 64  # steps per block of the projection driver (observables computed per block)
 BLOCK_CELLS = 2**20  # at most this many values of the block's profiles (8 MiB in float64)
 
+LEVELS_PER_OCTAVE = 16  # time steps on a ladder 2^(1/16) = 4.4% apart
+
+
 def time_step(scene, courant, t_end, nz):
-    """dt [s] at this scene's parameters: 2 nu_max dt / dZ^2 = courant (eq. 30), at most
-    t_end / MIN_STEPS. Traceable: under ``jit`` the step follows the viscosity being evaluated."""
+    """dt [s] at this scene's parameters: the largest step of the ladder (t_end / MIN_STEPS)
+    2^(-k / LEVELS_PER_OCTAVE), k = 0, 1, ..., within the CFL condition 2 nu_max dt / dZ^2 <=
+    courant (eq. 30). Traceable: under ``jit`` the step follows the viscosity being evaluated, at
+    most 4.4% shorter than the CFL step. On the ladder dt is piecewise constant in the parameters,
+    so derivatives are those of the discrete solution on its time grid (as for a fixed grid): a
+    step that moved continuously with nu would put into every derivative the shift of the whole
+    time grid, which cancels only at the end (and not in float32)."""
     dz = scene.h / nz
     nu = scene.rheology.viscosity_bound(scene)
+    top = t_end / MIN_STEPS
     safe = jnp.where(nu > 0.0, nu, 1.0)
-    dt_cfl = jnp.where(nu > 0.0, courant * dz**2 / (2.0 * safe), jnp.inf)
-    return jnp.minimum(dt_cfl, t_end / MIN_STEPS)
+    ratio = jnp.where(nu > 0.0, 2.0 * safe * top / (courant * dz**2), 0.0)  # top / dt_cfl
+    k = jnp.ceil(LEVELS_PER_OCTAVE * jnp.log2(jnp.maximum(ratio, 1.0)))
+    return top * jnp.exp2(-jax.lax.stop_gradient(k) / LEVELS_PER_OCTAVE)
+
 
 def blocks_needed(t_end, block, dt):
     """Blocks of ``block`` steps of dt that reach past t_end (one more when it falls on an edge)."""
@@ -124,7 +136,10 @@ class Plan:
     :mod:`jaxflow.schemes.projection`); stop_early: skip the blocks after the stop (the outputs
     are the same either way; False only measures what the skip saves); sample_times: times [s]
     at which b alone is wanted (``Solution.sample_b``; the projection scheme reconstructs it only
-    there).
+    there); adjoint: how the projection scheme may be differentiated, "reverse" (the default: a
+    ``lax.scan`` over the planned blocks, blocks past the stop or the end skipped; every JAX
+    transformation works) or "forward" (a ``lax.while_loop`` that ends at the stop or the end:
+    no cost at all past them, forward mode only; the calibration uses it).
 
     Projection scheme: the run reaches t_end; dt is recomputed at run time from the parameters
     evaluated (2 nu_max dt / dZ^2 = courant, at most t_end / MIN_STEPS), so ``dt`` and
@@ -147,6 +162,7 @@ class Plan:
     block: int = 1
     stop_early: bool = True
     sample_times: tuple = ()
+    adjoint: str = "reverse"
 
     @property
     def n_records(self) -> int:

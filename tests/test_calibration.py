@@ -159,8 +159,10 @@ def test_forward_and_reverse_mode_agree(misfit):
     # JAX's reverse mode through the scan, JAX's forward mode, and the fit's own forward mode
     # (Misfit.jacobian_physical / value_and_gradient: the derivative rows carried through the
     # steps by solve_jvp): the same derivative in three orders, so agreement to round-off.
+    # (the fit's slopes run a loop that ends at the stop, forward mode only: reverse mode goes
+    # through the same misfit built with adjoint="reverse", a scan over the planned blocks)
     m, p0, _ = misfit
-    rev = np.asarray(jax.grad(m.value_physical)(p0))
+    rev = np.asarray(jax.grad(Misfit(m.campaign, adjoint="reverse").value_physical)(p0))
     J = np.asarray(jax.jacfwd(m.residuals_physical)(p0))
     r = np.asarray(m.residuals_physical(p0))
     np.testing.assert_allclose(2.0 * J.T @ r, rev, rtol=1e-9)

@@ -136,7 +136,7 @@ def test_vanishing_viscosity_approaches_the_inviscid_solution(dtype, record_prop
     cfl_steps = math.ceil(sol.plan.t_end / (0.9 * dz**2 / (2.0 * nu)))
     assert cfl_steps < timegrid.MIN_STEPS
     assert sol.plan.n_steps <= 2 * timegrid.MIN_STEPS
-    assert sol.plan.courant < 0.1
+    assert float(sol.courant) < 0.1  # the achieved number (plan.courant is the target)
 
     exact = jf.simulate(base.replace(rheology=jf.Inviscid()), dtype=dtype)
     assert exact.scheme == "analytic"

@@ -103,8 +103,8 @@ def test_front_passage_erodes_to_the_bed_and_redeposits():
     # 0.080 s: the static layer is gone (b = 0) from the first block on, the layer keeps flowing
     # down to the bed, and a static layer forms again once S > 0 has decelerated the bed region;
     # b then rises to h and the layer stops. The inviscid solution redeposits when A(t) = int S
-    # returns to its running maximum (0): A(t*) = 0 at t* = 0.246 s; with viscosity b leaves the
-    # bed later (the bed region is kept moving by the layer above).
+    # returns to its running maximum (0): A(t*) = 0 at t* = 0.173 s; with viscosity b leaves the
+    # bed later (the bed region is kept moving by the layer above; measured 0.29 s at nz = 100).
     sol = jf.simulate(front_scene(), nz=100)
     t, b = np.asarray(sol.t), np.asarray(sol.b)
     g_cos = 9.81 * np.cos(np.radians(22.0))
@@ -112,7 +112,7 @@ def test_front_passage_erodes_to_the_bed_and_redeposits():
     assert np.all(b[(t > 0.01) & (S < 0.0)] == 0.0)
     assert float(sol.b_min) == 0.0
     lift_off = t[np.argmax((b > 0.0) & (t > 0.01))]
-    assert 0.246 < lift_off < 0.5, lift_off
+    assert 0.173 < lift_off < 0.5, lift_off
     assert np.all(np.diff(b[t > lift_off]) >= -1e-9)  # deposition only, once redeposition starts
     assert np.isfinite(float(sol.t_stop)) and float(sol.b[-1]) == pytest.approx(0.02)
     U = np.asarray(jf.simulate(front_scene(), nz=100, snapshots=(0.05,)).U[0])

@@ -11,7 +11,10 @@ layer has stopped when a stopping time is observed; b is reconstructed only at t
 times, from the profiles of the two steps around each (``Solution.snapshot_b``, equal to
 interpolating b recorded at every step), and the steps after the stop are skipped
 (``economical=False`` runs every slope to its stopping bound, records b at every step and skips
-nothing, to measure what this saves: ``benchmarks/run_length.py``).
+nothing, to measure what this saves: ``benchmarks/run_length.py``). The slopes run with
+``adjoint="forward"`` (:class:`~jaxflow.timegrid.Plan`): a loop that ends at the stop, which every
+derivative of the fit (forward mode) goes through; ``Misfit(..., adjoint="reverse")`` gives a
+misfit that ``jax.grad`` can also differentiate in reverse mode.
 """
 
 from __future__ import annotations
@@ -51,9 +54,10 @@ def source_terms(names):
 class Misfit:
     """Residuals and misfit of a :class:`~jaxflow.calibrate.campaign.Campaign`."""
 
-    def __init__(self, campaign, economical=True):
+    def __init__(self, campaign, economical=True, adjoint="forward"):
         self.campaign = campaign
         self.economical = economical
+        self.adjoint = adjoint
         self.names = campaign.names
         self.inputs = {**DEFAULTS, **campaign.dataset.scene, **campaign.fixed}
         self.low = np.array([p.low for p in campaign.free])
@@ -122,13 +126,15 @@ class Misfit:
         plan = timegrid.plan(planning, nz=c.nz, t_end=t_end, snapshots=tuple(snap_times),
                              samples=tuple(sample_times), courant=c.courant,
                              record_every=every, stepping=c.stepping)
+        plan = dataclasses.replace(plan, adjoint=self.adjoint)
         if not self.economical:  # the same steps, continued to the stopping bound, all recorded
             bound = timegrid.stopping_bound(planning)
             bound = 1.01 * bound if math.isfinite(bound) else MAX_TIME
             block = timegrid.block_size(c.nz, 1)
             n = max(plan.n_steps, block * math.ceil(bound / plan.dt / block))
             plan = dataclasses.replace(plan, n_steps=n, t_end=max(plan.t_end, bound),
-                                       record_every=1, block=block, stop_early=False)
+                                       record_every=1, block=block, stop_early=False,
+                                       adjoint="reverse")
         index = {t: k for k, t in enumerate(snap_times)}
         samples = {t: k for k, t in enumerate(sample_times)}
         return {"theta": theta, "plan": plan, "interface": interface, "velocity": velocity,

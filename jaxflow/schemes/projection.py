@@ -113,10 +113,10 @@ def _source_now(scene, aux, t):
 def prepare(scene, plan, dtype):
     """:class:`Aux` of a run (see there)."""
     grid = Grid(scene.h, plan.nz)
-    dt_cfl = time_step(scene, plan.courant, plan.t_end, plan.nz)
     # a plan too short for these parameters is stretched to reach t_end, at a larger courant
-    # number (reported in the solution; simulate() refuses it eagerly)
-    dt = jnp.maximum(dt_cfl, plan.t_end * (1.0 + 1e-9) / plan.n_steps)
+    # number (reported in the solution; simulate() refuses it)
+    dt = jnp.maximum(time_step(scene, plan.courant, plan.t_end, plan.nz),
+                     plan.t_end * (1.0 + 1e-9) / plan.n_steps)
     Z = grid.centres(dtype)
     if scene.constant_source:
         S = scene.source_term
@@ -126,10 +126,7 @@ def prepare(scene, plan, dtype):
         S = None
     implicit = None
     if plan.stepping == "implicit":
-        # r = nu dt / dZ^2 is courant / 2 where the CFL step is taken: written so, its derivative
-        # is exactly 0 rather than the difference of two large terms
-        r = jnp.where(dt == dt_cfl, 0.5 * plan.courant + 0.0 * dt,
-                      scene.rheology.nu * dt / grid.dz**2)
+        r = scene.rheology.nu * dt / grid.dz**2
         implicit = (r, *implicit_pivots(r, plan.nz, r.dtype))
     return Aux(dt, grid.dz, grid.face_depths(dtype), Z, S, implicit)
 
@@ -139,8 +136,8 @@ def explicit_step(X, n, scene, aux, tangents=None):
 
     Row 0 is U^n; when ``tangents`` = (scene derivatives, aux derivatives) along P directions is
     given, rows 1..P are the derivatives of U^n, advanced by the same stencil in one fused
-    expression with the flux linearised about row 0 (and the step dt's own derivative, which the
-    CFL step (30) takes from the viscosity). Row 0 alone runs as a one-dimensional array, which
+    expression with the flux linearised about row 0 (dt is piecewise constant in the parameters,
+    :func:`jaxflow.timegrid.time_step`). Row 0 alone runs as a one-dimensional array, which
     XLA compiles to a faster loop than a (1, nz) one. n: the step number (U^n is at t = n dt).
     """
     dz, depth, dt = aux.dz, aux.depth, aux.dt
@@ -152,14 +149,11 @@ def explicit_step(X, n, scene, aux, tangents=None):
     ghost = jnp.concatenate([-X[:, :1], X, X[:, -1:]], axis=1)
     G = jnp.diff(ghost, axis=1) / dz
 
-    def flux_and_source(G0, scene, aux):
-        return scene.rheology.flux(G0, depth, scene), _source_now(scene, aux, n * aux.dt)
-    (phi, S), (dphi, dS) = along(flux_and_source, (G[0], scene, aux), (G[1:], *tangents))
-    rate = jnp.diff(phi) / dz - S
-    drate = jnp.diff(dphi, axis=1) / dz - jnp.reshape(dS, (dS.shape[0], -1))
-    ddt = tangents[1].dt
-    return jnp.concatenate([(X[0] + dt * rate)[None],
-                            X[1:] + dt * drate + ddt[:, None] * rate[None]])
+    def rate(G0, scene, aux):  # dU/dt of the step, for row 0
+        phi = scene.rheology.flux(G0, depth, scene)
+        return jnp.diff(phi) / dz - _source_now(scene, aux, n * aux.dt)
+    r, dr = along(rate, (G[0], scene, aux), (G[1:], *tangents))
+    return jnp.concatenate([(X[0] + dt * r)[None], X[1:] + dt * dr])
 
 
 def _linear_recurrence(a, c, reverse):
@@ -233,6 +227,35 @@ def solve_jvp(scene, tangents, plan):
     same arrays as U through the steps.
     """
     return _run(scene, tangents, plan)
+
+
+def _while_blocks(block, done, held, carry, n_blocks, per_block, dtype):
+    """The blocks in a ``lax.while_loop`` that ends at the stop or the end (``plan.adjoint =
+    "forward"``): no iteration at all past them, where the scan of the default driver still
+    visits every planned block to skip it. Forward mode differentiates through it; reverse mode
+    cannot. The b records of the blocks not run hold the last one, as the skip does."""
+    core, bufs, dbufs = carry
+    X = core[0]
+    P = X.shape[0] - 1
+    records = (jnp.zeros((n_blocks, per_block), dtype),
+               None if core[2] is None else jnp.zeros((n_blocks, P, per_block), dtype))
+
+    def body(c):
+        carry, (rec, drec) = c
+        i = carry[0][3].astype(jnp.int32)
+        carry, (b, db) = block(carry, None, skipping=False)
+        rec = rec.at[i].set(b)
+        drec = None if db is None else drec.at[i].set(db)
+        return carry, (rec, drec)
+
+    carry, (rec, drec) = jax.lax.while_loop(lambda c: ~done(c[0][0]), body, (carry, records))
+    (_, state, dstate, i), bufs, dbufs = carry
+    ran = jnp.arange(n_blocks) < i
+    b, db = held(state, dstate)
+    rec = jnp.where(ran[:, None], rec, b)
+    if drec is not None:
+        drec = jnp.where(ran[:, None, None], drec, db[None, :, None])
+    return (state, dstate, bufs, dbufs), (rec, drec)
 
 
 def _needed_steps(times, dt, n_last):
@@ -361,28 +384,42 @@ def _run(scene, tangents, plan):
         """A block after the stop (S >= 0 from now on, so U = 0 stays 0 and b = h) or past the
         end this evaluation needs: nothing computed, b held."""
         X, state, dstate, i = core
-        out = (jnp.full(K // every, state[2], dtype), jnp.zeros((need_p.shape[0], nz), dtype),
-               jnp.full(need_b.shape[0], state[2], dtype))
+        b, db = held(state, dstate)
+        out = (jnp.full(K // every, b, dtype), jnp.zeros((need_p.shape[0], nz), dtype),
+               jnp.full(need_b.shape[0], b, dtype))
         P = X.shape[0] - 1
         dout = None if tangents is None else (
-            jnp.broadcast_to(dstate[2][:, None], (P, K // every)),
+            jnp.broadcast_to(db[:, None], (P, K // every)),
             jnp.zeros((P, *out[1].shape), dtype),
-            jnp.broadcast_to(dstate[2][:, None], (P, need_b.shape[0])))
+            jnp.broadcast_to(db[:, None], (P, need_b.shape[0])))
         return (X, state, dstate, i + 1), (out, dout)
 
-    def block(carry, _):
-        core, bufs, dbufs = carry
+    def held(state, dstate):
+        """b (and its derivatives) where no block runs: h after the stop, else the last b."""
+        stopped = jnp.isfinite(state[1])
+        b = jnp.where(stopped, scene.h, state[2])
+        return b, None if dstate is None else jnp.where(stopped, dscene.h, dstate[2])
+
+    def done(core):
+        """Past the end this evaluation needs, or stopped with S >= 0 from now on."""
         i, t_stop = core[3], core[1][1]
+        stopped = jnp.isfinite(t_stop) & (source_min(scene, i * K * dt0) >= 0.0)
+        return (i >= n_run) | (stopped if plan.stop_early else False)
+
+    def block(carry, _, skipping=True):
+        core, bufs, dbufs = carry
+        i = core[3]
         pos_p, pos_b = need_p - 1 - (i * K).astype(jnp.int32), need_b - 1 - (i * K).astype(
             jnp.int32)
         in_p = (need_p >= 1) & (pos_p >= 0) & (pos_p < K)
         in_b = (need_b >= 1) & (pos_b >= 0) & (pos_b < K)
         pos_p, pos_b = jnp.clip(pos_p, 0, K - 1), jnp.clip(pos_b, 0, K - 1)
         holds = jnp.any(in_b)  # profile times are sample times too
-        skip = i >= n_run
-        if plan.stop_early:
-            skip = skip | (jnp.isfinite(t_stop) & (source_min(scene, i * K * dt0) >= 0.0))
-        core, (out, dout) = jax.lax.cond(skip, skip_block, run_block, core, pos_p, pos_b, holds)
+        if skipping:
+            core, (out, dout) = jax.lax.cond(done(core), skip_block, run_block, core, pos_p,
+                                             pos_b, holds)
+        else:
+            core, (out, dout) = run_block(core, pos_p, pos_b, holds)
         b, rows, samples = out
 
         def write(bufs, dbufs):  # outside the conditionals, so that buffers update in place
@@ -409,8 +446,12 @@ def _run(scene, tangents, plan):
     X = U0[None] if dots is None else jnp.concatenate([U0[None], dots[0]])
     dstate, dbufs = (None, None) if dots is None else dots[1:]
     carry = ((X, state, dstate, jnp.zeros((), dtype)), bufs, dbufs)
-    ((_, state, dstate, _), bufs, dbufs), (b, db) = jax.lax.scan(block, carry, None,
-                                                                 length=n_blocks)
+    if plan.adjoint == "reverse":
+        ((_, state, dstate, _), bufs, dbufs), (b, db) = jax.lax.scan(block, carry, None,
+                                                                     length=n_blocks)
+    else:
+        (state, dstate, bufs, dbufs), (b, db) = _while_blocks(block, done, held, carry,
+                                                              n_blocks, K // every, dtype)
 
     def finish(t_stop, bufs, b, scene, aux):
         rows, samples = bufs
