@@ -54,9 +54,10 @@ def _check_courant(solution):
     courant = float(np.max(np.asarray(solution.courant)))
     if courant > 1.0 + 1e-9:
         raise ValueError(
-            f"courant = {courant:.4g} is out of range; valid range (0, 1]: the plan (made for "
-            f"n_steps = {plan.n_steps}) is too short for this scene's viscosity; plan again with "
-            "jaxflow.plan(scene), or plan for the scene with the largest viscosity")
+            f"courant = {courant:.4g} is out of range; valid range (0, 1]: the plan's time step "
+            f"(dt = {plan.dt:.3g} s, n_steps = {plan.n_steps}) is too long for this scene's "
+            "viscosity; plan again with jaxflow.plan(scene), or for the scene with the largest "
+            "viscosity (with adaptive=True each run then takes the step of its own)")
 
 
 _TRACED = ("simulate() needs concrete parameters to plan its time grid; under jax.grad/jit build "
@@ -83,7 +84,7 @@ def simulate_batch(scenes, plan, *, devices=None):
     for k, scene in enumerate(scenes):
         validate(scene)
         timegrid.check_plan(scene, plan)
-        if plan.scheme == "projection":
+        if plan.scheme == "projection" and plan.adaptive:
             dt = float(timegrid.time_step(scene, plan.courant, plan.t_end, plan.nz))
             needed = plan.block * int(timegrid.blocks_needed(plan.t_end, plan.block, dt))
             if needed > plan.n_steps:
@@ -91,6 +92,13 @@ def simulate_batch(scenes, plan, *, devices=None):
                                  f"to reach t_end = {plan.t_end:g} s; the plan has n_steps = "
                                  f"{plan.n_steps} (plan for the scene with the largest "
                                  "viscosity)")
+        elif plan.scheme == "projection" and plan.stepping == "explicit":
+            dz = float(scene.h) / plan.nz
+            courant = 2.0 * float(scene.rheology.viscosity_bound(scene)) * plan.dt / dz**2
+            if courant > 1.0 + 1e-12:
+                raise ValueError(f"simulate_batch: scene {k} needs courant = {courant:.4g} on "
+                                 f"this plan; valid range (0, 1] (plan for the scene with the "
+                                 f"largest viscosity)")
     devices = list(jax.devices() if devices is None else devices)
     n = len(scenes)
     padded = scenes + [scenes[-1]] * (-n % len(devices))

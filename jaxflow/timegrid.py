@@ -41,24 +41,16 @@ MAX_IMPLICIT_COURANT = 1e6  # 2 nu dt / dZ^2 of an implicit step; beyond, dt is 
 BLOCK_STEPS = 64  # steps per block of the projection driver (observables computed per block)
 BLOCK_CELLS = 2**20  # at most this many values of the block's profiles (8 MiB in float64)
 
-LEVELS_PER_OCTAVE = 16  # time steps on a ladder 2^(1/16) = 4.4% apart
-
-
 def time_step(scene, courant, t_end, nz):
-    """dt [s] at this scene's parameters: the largest step of the ladder (t_end / MIN_STEPS)
-    2^(-k / LEVELS_PER_OCTAVE), k = 0, 1, ..., within the CFL condition 2 nu_max dt / dZ^2 <=
-    courant (eq. 30). Traceable: under ``jit`` the step follows the viscosity being evaluated, at
-    most 4.4% shorter than the CFL step. On the ladder dt is piecewise constant in the parameters,
-    so derivatives are those of the discrete solution on its time grid (as for a fixed grid): a
-    step that moved continuously with nu would put into every derivative the shift of the whole
-    time grid, which cancels only at the end (and not in float32)."""
+    """dt [s] of an adaptive plan at this scene's parameters: 2 nu_max dt / dZ^2 = courant (the
+    CFL condition, eq. 30), at most t_end / MIN_STEPS. Traceable: under ``jit`` the step follows
+    the viscosity being evaluated, continuously, so the discrete solution is a smooth function of
+    the parameters through it (its derivatives include the step's own dependence on them)."""
     dz = scene.h / nz
     nu = scene.rheology.viscosity_bound(scene)
-    top = t_end / MIN_STEPS
     safe = jnp.where(nu > 0.0, nu, 1.0)
-    ratio = jnp.where(nu > 0.0, 2.0 * safe * top / (courant * dz**2), 0.0)  # top / dt_cfl
-    k = jnp.ceil(LEVELS_PER_OCTAVE * jnp.log2(jnp.maximum(ratio, 1.0)))
-    return top * jnp.exp2(-jax.lax.stop_gradient(k) / LEVELS_PER_OCTAVE)
+    dt_cfl = jnp.where(nu > 0.0, courant * dz**2 / (2.0 * safe), jnp.inf)
+    return jnp.minimum(dt_cfl, t_end / MIN_STEPS)
 
 
 def blocks_needed(t_end, block, dt):
@@ -141,10 +133,15 @@ class Plan:
     transformation works) or "forward" (a ``lax.while_loop`` that ends at the stop or the end:
     no cost at all past them, forward mode only; the calibration uses it).
 
-    Projection scheme: the run reaches t_end; dt is recomputed at run time from the parameters
-    evaluated (2 nu_max dt / dZ^2 = courant, at most t_end / MIN_STEPS), so ``dt`` and
-    ``n_steps`` are those of the scene the plan was made for and n_steps is the most steps any
-    evaluation may take (fewer are taken where the viscosity allows a longer step).
+    adaptive: the projection scheme's time step is fixed (``dt``, the default: derivatives are
+    those of the discrete solution on that grid, and a run at a larger viscosity than planned is
+    refused) or computed at run time from the parameters evaluated (:func:`time_step`; ``dt`` and
+    ``n_steps`` are then those of the scene the plan was made for, n_steps the most steps any
+    evaluation may take, and each run costs what its own viscosity needs: the calibration's
+    plans, made at the corner of the parameter box).
+
+    The run always reaches t_end (n_steps dt >= t_end, and every time up to t_end may be asked
+    for).
     """
 
     scheme: str
@@ -163,6 +160,7 @@ class Plan:
     stop_early: bool = True
     sample_times: tuple = ()
     adjoint: str = "reverse"
+    adaptive: bool = False
 
     @property
     def n_records(self) -> int:
@@ -221,7 +219,7 @@ def block_size(nz, record_every):
 
 def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapshots=None,
          courant=None, record_every=None, dtype=None, interface="continuous", dt_max=DT0,
-         stepping=None, samples=()) -> Plan:
+         stepping=None, samples=(), adaptive=False) -> Plan:
     """Fix the scheme, grid and time steps for a concrete, validated scene.
 
     preset: "fast", "default" or "fine" (:data:`PRESETS`): values of nz, courant, stepping, dtype
@@ -264,6 +262,7 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
     courant = validation.check_range(
         "courant", courant, 0.0, 1.0 if stepping == "explicit" else MAX_IMPLICIT_COURANT,
         low_open=True)
+    default_end = t_end is None
     if t_end is None:
         t_bound = stopping_bound(scene)
         t_end = min(1.01 * t_bound, MAX_TIME) if math.isfinite(t_bound) else MAX_TIME
@@ -303,21 +302,32 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
                     record_every=record_every, snapshot_times=snapshots, dtype=dtype,
                     courant=0.0, interface=interface, t_end=t_end, stepping=stepping,
                     block=block, sample_times=samples)
-    dt = float(time_step(scene, courant, t_end, nz))
     block = block_size(nz, record_every)
-    n_blocks = t_end / (block * dt)
-    if n_blocks + 1 > MAX_STEPS // block:
+    nu_max = float(scene.rheology.viscosity_bound(scene))
+    dz = float(scene.h) / nz
+    if adaptive:
+        dt = float(time_step(scene, courant, t_end, nz))
+        steps = t_end / dt
+    else:
+        dt_cfl = courant * dz**2 / (2.0 * nu_max) if nu_max > 0 else math.inf
+        steps = max(t_end / dt_cfl, MIN_STEPS)
+    if steps / block + 1 > MAX_STEPS // block:
         if block > MAX_STEPS // 2:
             raise ValueError(f"record_every = {record_every} is larger than the run allows; valid "
                              f"range 1 <= record_every <= {MAX_STEPS // 2}")
-        nu_max = float(scene.rheology.viscosity_bound(scene))
         raise ValueError(
-            f"nu_max = {nu_max:g} m^2/s with nz = {nz} needs {t_end / dt:.3g} time steps of "
-            f"{dt:.3g} s (CFL condition, eq. 30) to reach t_end = {t_end:g} s; at most "
-            f"{MAX_STEPS} are allowed: use fewer cells or a shorter run")
-    n_steps = block * int(blocks_needed(t_end, block, dt))
+            f"nu_max = {nu_max:g} m^2/s with nz = {nz} needs {steps:.3g} time steps (CFL "
+            f"condition, eq. 30) to reach t_end = {t_end:g} s; at most {MAX_STEPS} are allowed: "
+            "use fewer cells or a shorter run")
+    if adaptive:  # whole blocks past t_end at the planned step; each run takes its own
+        n_steps = block * int(blocks_needed(t_end, block, dt))
+    else:  # a fixed grid of whole blocks with dt <= the CFL step, ending at or after t_end
+        n_steps = block * math.ceil(math.ceil(steps) / block)
+        dt = t_end / n_steps
+        if default_end:  # the stopping bound falls inside the run, not on its last step
+            n_steps += block
     return Plan(
         scheme=chosen, reason=reason, nz=nz, n_steps=n_steps, dt=dt, record_every=record_every,
         snapshot_times=snapshots, dtype=dtype, courant=courant, interface=interface,
-        t_end=t_end, stepping=stepping, block=block, sample_times=samples,
+        t_end=t_end, stepping=stepping, block=block, sample_times=samples, adaptive=adaptive,
     )

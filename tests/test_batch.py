@@ -30,7 +30,7 @@ def test_batch_equals_single_runs():
 def test_batch_refuses_a_plan_too_coarse_for_a_member():
     scenes = [jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(nu))
               for nu in (5e-5, 2e-4)]
-    with pytest.raises(ValueError, match="scene 1 needs"):
+    with pytest.raises(ValueError, match="scene 1 needs courant"):
         jf.simulate_batch(scenes, jf.plan(scenes[0], nz=50))
 
 

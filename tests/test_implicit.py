@@ -128,11 +128,21 @@ def test_implicit_gradients_match_central_differences():
         sol = jf.simulate(base.replace(rheology=jf.ConstantViscosity(nu), delta=delta), plan=plan)
         return jnp.stack([jnp.mean(sol.b), sol.t_stop, jnp.mean(sol.U[0])])
 
+    @jax.jit
+    def records(nu, delta):
+        return jf.simulate(base.replace(rheology=jf.ConstantViscosity(nu), delta=delta),
+                           plan=plan).b
+
     x0 = (5e-5, float(base.delta))
     for argnum in (0, 1):
         ad = jax.jacfwd(scalars, argnums=argnum)(*x0)
         rev = jax.jacrev(scalars, argnums=argnum)(*x0)
-        np.testing.assert_allclose(np.asarray(rev), np.asarray(ad), rtol=1e-10)
+        # round-off of the two modes, 1e-10 relative; for the mean of b, relative to the size of
+        # the terms summed (d b_k / dparameter, of both signs), not of their sum, which on this
+        # grid nearly cancels (d mean(b) / dnu = -0.032 from terms of mean size 35)
+        terms = float(np.mean(np.abs(np.asarray(jax.jacfwd(records, argnums=argnum)(*x0)))))
+        np.testing.assert_allclose(np.asarray(rev), np.asarray(ad), rtol=1e-10,
+                                   atol=1e-10 * terms)
         # Relative step 1e-6, not the helper's 1e-8: the sweeps' round-off in nu is larger
         # (measured: FD of mean b off AD by 5e-4 at step 1e-8, 1% at 1e-9, from cancellation in
         # r = nu dt / dZ^2 ~ 10), while steps 1e-5 and 1e-6 agree with AD to 6e-6; rtol 1e-4 as in

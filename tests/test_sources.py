@@ -205,13 +205,14 @@ def test_gradients_with_respect_to_source_parameters():
 
 # -- the time grid follows the parameters --------------------------------------------------------
 def test_a_plan_for_a_large_viscosity_runs_a_small_one_at_its_own_step():
-    # The step is computed at run time from the viscosity evaluated: a plan made at nu = 1e-3 (the
-    # corner of a calibration box) run at nu = 1e-5 takes the step of nu = 1e-5 and gives the
+    # On an adaptive plan the step is computed at run time from the viscosity evaluated: a plan
+    # made at nu = 1e-3 (the corner of a calibration box) run at nu = 1e-5 takes the step of
+    # nu = 1e-5 and gives the
     # outputs of that scene's own plan (identical arithmetic, so to round-off), with fewer steps.
     big = jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(1e-3))
     small = big.replace(rheology=jf.ConstantViscosity(1e-5))
-    corner = jf.plan(big, nz=60, t_end=1.0, snapshots=(0.3,), samples=(0.5,))
-    own = jf.plan(small, nz=60, t_end=1.0, snapshots=(0.3,), samples=(0.5,))
+    corner = jf.plan(big, nz=60, t_end=1.0, snapshots=(0.3,), samples=(0.5,), adaptive=True)
+    own = jf.plan(small, nz=60, t_end=1.0, snapshots=(0.3,), samples=(0.5,), adaptive=True)
     assert corner.n_steps > 20 * own.n_steps
     a, b = jf.simulate(small, plan=corner), jf.simulate(small, plan=own)
     assert float(a.dt) == float(b.dt)
@@ -225,5 +226,8 @@ def test_a_plan_for_a_large_viscosity_runs_a_small_one_at_its_own_step():
 def test_a_plan_too_short_for_a_larger_viscosity_is_refused():
     small = jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(5e-5))
     plan = jf.plan(small, nz=60)
-    with pytest.raises(ValueError, match=r"courant = .* valid range \(0, 1\].*too short"):
+    with pytest.raises(ValueError, match=r"courant = .* valid range \(0, 1\].*too long"):
         jf.simulate(small.replace(rheology=jf.ConstantViscosity(2e-4)), plan=plan)
+    adaptive = jf.plan(small, nz=60, adaptive=True)  # too few steps for nu = 2e-4: stretched
+    with pytest.raises(ValueError, match=r"courant = .* valid range \(0, 1\]"):
+        jf.simulate(small.replace(rheology=jf.ConstantViscosity(2e-4)), plan=adaptive)

@@ -25,6 +25,7 @@ import numpy as np
 import jaxflow as jf
 from jaxflow._pytree import along
 from jaxflow.observables import resolved_curvature
+from jaxflow.calibrate.model import Misfit
 from jaxflow.schemes import projection
 
 C_SOURCE = pathlib.Path(__file__).with_name("projection.c")
@@ -179,7 +180,6 @@ def three_slope_misfit(nz):
                         nz=nz, courant=0.9, free=(FreeParameter("nu", 4e-5, 1e-5, 1e-4),
                                                   FreeParameter("delta_deg", 26.5, 25.5, 28.0)),
                         fixed={}, steps=0, tolerance=1e-9)
-    from jaxflow.calibrate.model import Misfit
     return Misfit(campaign)
 
 
@@ -189,7 +189,8 @@ def gradient(repeats, nz):
     x = misfit.to_unconstrained(np.array([4.5e-5, 26.3]))
     value = jax.jit(misfit.value)
     value_and_grad = jax.jit(jax.value_and_grad(misfit.objective))
-    reverse = jax.jit(jax.value_and_grad(misfit.value))  # plain reverse mode, for comparison
+    # plain reverse mode, for comparison (through the scan driver, which reverse mode needs)
+    reverse = jax.jit(jax.value_and_grad(Misfit(misfit.campaign, adjoint="reverse").value))
     compile_value, v = timed_first_call(lambda: value(x))
     compile_vg, (v2, g) = timed_first_call(lambda: value_and_grad(x))
     compile_rev, (_, g_rev) = timed_first_call(lambda: reverse(x))

@@ -22,6 +22,7 @@ PARAMETERS = {
                                *(q for term in OPTIONAL_TERMS for q in term.parameters))}
     for name, cls in RHEOLOGIES.items() if name != "inviscid"}
 FREE = {name: tuple(table) for name, table in PARAMETERS.items()}
+ALL_PARAMETERS = {n: p for table in PARAMETERS.values() for n, p in table.items()}
 UNITS = {p.name: p.unit for table in PARAMETERS.values() for p in table.values()}
 DEFAULT_DELTA_DEG = DELTA.default
 
@@ -35,13 +36,19 @@ class FreeParameter:
     meta: Parameter = None
 
     @property
+    def record(self):
+        """The parameter's metadata (from the families when not given)."""
+        return self.meta if self.meta is not None else ALL_PARAMETERS[self.name]
+
+    @property
     def log_scale(self):
         """Parameters that span decades (nu) are optimised in log space."""
-        return self.meta.log if self.meta is not None else self.name == "nu"
+        return self.record.log
 
     @property
     def worst(self):
-        return self.meta.worst if self.meta is not None else "high"
+        """The bound at which a run needs the most steps (:class:`Parameter`)."""
+        return self.record.worst
 
 
 @dataclasses.dataclass(frozen=True)

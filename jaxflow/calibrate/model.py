@@ -65,6 +65,14 @@ class Misfit:
         self.log = np.array([p.log_scale for p in campaign.free])
         mentioned = {*self.names, *campaign.fixed, *campaign.dataset.scene}
         self.terms = source_terms(mentioned)
+        # The time step follows the parameters (an adaptive plan) where C0 of eq. (32) does not
+        # depend on the interface's depth. Where it does (mu(I), side walls), the projection
+        # takes C0 at the interface of the previous block of steps, and with a step that moves
+        # with the parameters an observation time passes from one block to the next, a small
+        # jump of the misfit (seen as a first-order Taylor remainder): those campaigns keep a
+        # fixed grid, planned at the corner of the box.
+        self.adaptive = campaign.rheology == "constant" and not any(
+            t.depth_dependent for t in self.terms)
         self.groups = [self._group(theta) for theta in campaign.dataset.slopes]
 
     # -- parameters ---------------------------------------------------------------------------
@@ -125,7 +133,8 @@ class Misfit:
         every = timegrid.BLOCK_STEPS
         plan = timegrid.plan(planning, nz=c.nz, t_end=t_end, snapshots=tuple(snap_times),
                              samples=tuple(sample_times), courant=c.courant,
-                             record_every=every, stepping=c.stepping)
+                             record_every=every, stepping=c.stepping,
+                             adaptive=self.adaptive)
         plan = dataclasses.replace(plan, adjoint=self.adjoint)
         if not self.economical:  # the same steps, continued to the stopping bound, all recorded
             bound = timegrid.stopping_bound(planning)

@@ -113,10 +113,13 @@ def _source_now(scene, aux, t):
 def prepare(scene, plan, dtype):
     """:class:`Aux` of a run (see there)."""
     grid = Grid(scene.h, plan.nz)
-    # a plan too short for these parameters is stretched to reach t_end, at a larger courant
-    # number (reported in the solution; simulate() refuses it)
-    dt = jnp.maximum(time_step(scene, plan.courant, plan.t_end, plan.nz),
-                     plan.t_end * (1.0 + 1e-9) / plan.n_steps)
+    if plan.adaptive:
+        # a plan too short for these parameters is stretched to reach t_end, at a larger courant
+        # number (reported in the solution; simulate() refuses it)
+        dt = jnp.maximum(time_step(scene, plan.courant, plan.t_end, plan.nz),
+                         plan.t_end * (1.0 + 1e-9) / plan.n_steps)
+    else:
+        dt = jnp.asarray(plan.dt, dtype)
     Z = grid.centres(dtype)
     if scene.constant_source:
         S = scene.source_term
@@ -136,8 +139,8 @@ def explicit_step(X, n, scene, aux, tangents=None):
 
     Row 0 is U^n; when ``tangents`` = (scene derivatives, aux derivatives) along P directions is
     given, rows 1..P are the derivatives of U^n, advanced by the same stencil in one fused
-    expression with the flux linearised about row 0 (dt is piecewise constant in the parameters,
-    :func:`jaxflow.timegrid.time_step`). Row 0 alone runs as a one-dimensional array, which
+    expression with the flux linearised about row 0 (and, on an adaptive plan, the derivative of
+    dt itself). Row 0 alone runs as a one-dimensional array, which
     XLA compiles to a faster loop than a (1, nz) one. n: the step number (U^n is at t = n dt).
     """
     dz, depth, dt = aux.dz, aux.depth, aux.dt
@@ -153,7 +156,8 @@ def explicit_step(X, n, scene, aux, tangents=None):
         phi = scene.rheology.flux(G0, depth, scene)
         return jnp.diff(phi) / dz - _source_now(scene, aux, n * aux.dt)
     r, dr = along(rate, (G[0], scene, aux), (G[1:], *tangents))
-    return jnp.concatenate([(X[0] + dt * r)[None], X[1:] + dt * dr])
+    ddt = tangents[1].dt  # zero on a fixed grid; the step's derivative on an adaptive one
+    return jnp.concatenate([(X[0] + dt * r)[None], X[1:] + dt * dr + ddt[:, None] * r[None]])
 
 
 def _linear_recurrence(a, c, reverse):
@@ -278,7 +282,8 @@ def _run(scene, tangents, plan):
                       None if dscene is None else (dscene,))
     step_tangents = None if tangents is None else (dscene, daux)
     dt0 = jax.lax.stop_gradient(aux.dt)
-    n_run = blocks_needed(plan.t_end, K, dt0)  # blocks this evaluation needs (<= n_blocks)
+    # blocks this evaluation needs (<= n_blocks)
+    n_run = blocks_needed(plan.t_end, K, dt0) if plan.adaptive else float(n_blocks)
 
     profile_times = jnp.asarray(plan.snapshot_times, dtype)
     sample_times = jnp.asarray(tuple(plan.snapshot_times) + tuple(plan.sample_times), dtype)
