@@ -16,7 +16,7 @@ import sys
 import tempfile
 import time
 
-from jaxflow._files import staged
+from jaxflow._files import check_outputs, clean_stale, commit, staged, staging_prefix
 
 PROFILE_CHOICES = ("linear", "exponential", "bagnold")
 RHEOLOGY_CHOICES = ("inviscid", "constant", "mu-i")
@@ -41,10 +41,24 @@ def one_line(message):
     return str(message).replace("\r", "\\r").replace("\n", "\\n")
 
 
-def _check_output_path(path):
-    """Refuse an output path that is or names a folder (before any work is done)."""
-    if path and (os.path.isdir(path) or path.endswith(("/", os.sep))):
-        raise ValueError(f"output path {path!r} is a folder; give a file name")
+class Interrupted(Exception):
+    """Ctrl-C, with the line that says what was kept."""
+
+
+# Planning arithmetic that over- or underflows (e.g. --h 1e-300: dZ^2 = 0 in the CFL step) is an
+# input beyond what the solver computes, not a crash.
+ARITHMETIC = (ArithmeticError,)
+
+
+def _outputs(args, *names):
+    """(option, path) of each output option given (an empty path is refused, not skipped)."""
+    return [(f"--{n.replace('_', '-')}", getattr(args, n)) for n in names
+            if getattr(args, n, None) is not None]
+
+
+def _dump_json(record, tmp):
+    with open(tmp, "w") as f:
+        json.dump(record, f, indent=1, allow_nan=False)
 
 
 def _times(text):
@@ -106,6 +120,8 @@ def build_parser():
     c.add_argument("--plot", metavar="PATH", help="model against data (default: next to --json)")
     c.add_argument("--resume", action="store_true",
                    help="continue a killed run from its last saved step")
+    c.add_argument("--plot-only", action="store_true",
+                   help="redraw the plot from the record at --json (after a kill while plotting)")
     c.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     f = sub.add_parser("figures", help="recompute the paper's Figures 5, 10-16 and Table 1")
     f.add_argument("--out", default="figures", help="output folder (figures)")
@@ -140,8 +156,7 @@ def run_simulate(args, log):
     import jaxflow as jf
     from jaxflow.plotting import plot_solution
 
-    for path in (args.json, args.plot):
-        _check_output_path(path)
+    check_outputs(_outputs(args, "json", "plot"))
     scene = scene_from_args(args)
     plan = jf.plan(scene, scheme=args.scheme, preset=args.preset, nz=args.nz, t_end=args.t_end,
                    snapshots=args.snapshots, courant=args.courant, record_every=args.record_every,
@@ -162,19 +177,16 @@ def run_simulate(args, log):
                        "b_min": "m", "angles": "deg", "nu": "m^2/s", "wall_time_s": "s"}
     pending = []
     try:
-        if args.json:
-            def dump(tmp):
-                with open(tmp, "w") as f:
-                    json.dump(record, f, indent=1, allow_nan=False)
-            pending.append((staged(args.json, dump), args.json))
-        if args.plot:
+        if args.json is not None:
+            pending.append((staged(args.json, lambda tmp: _dump_json(record, tmp)), args.json))
+        if args.plot is not None:
             title = (f"theta = {args.theta:g} deg, delta = {args.delta:g} deg, {args.profile}, "
                      f"{scene.rheology.name}" + (f" nu = {args.nu:g} m^2/s"
                                                  if args.rheology == "constant" else ""))
             pending.append((staged(args.plot, lambda tmp: plot_solution(sol, tmp, title)),
                             args.plot))
         for tmp, final in pending:
-            os.replace(tmp, final)
+            commit(tmp, final)
     except BaseException:
         for tmp, _ in pending:
             if os.path.exists(tmp):
@@ -187,17 +199,46 @@ def run_simulate(args, log):
 
 def run_calibrate(args, log):
     from jaxflow.calibrate import Misfit, calibrate, load_campaign
-    from jaxflow.calibrate.report import plot_fit
+    from jaxflow.calibrate.fit import checkpoint_path
+    from jaxflow.calibrate.report import plot_fit, read_record
 
+    if args.plot_only and args.resume:
+        raise ValueError("--plot-only redraws the plot of a finished record; it takes no --resume")
     campaign = load_campaign(args.campaign)
     stem = os.path.splitext(os.path.basename(args.campaign))[0]
-    json_path = args.json or os.path.join("results", f"{stem}.json")
-    plot_path = args.plot or os.path.splitext(json_path)[0] + ".png"
-    for path in (json_path, plot_path):
-        _check_output_path(path)
-    record = calibrate(campaign, json_path=json_path, resume=args.resume, log=log)
-    tmp = staged(plot_path, lambda tmp: plot_fit(Misfit(campaign), record, tmp))
-    os.replace(tmp, plot_path)
+    json_path = args.json if args.json is not None else os.path.join("results", f"{stem}.json")
+    plot_path = (args.plot if args.plot is not None
+                 else os.path.splitext(json_path)[0] + ".png")
+    json_option = "--json" if args.json is not None else "--json (default)"
+    plot_option = "--plot" if args.plot is not None else "--plot (default: next to --json)"
+    inputs = [("campaign", args.campaign),
+              *(("data set file", path) for path in campaign.dataset.files)]
+    if args.plot_only:  # the record is read: an input
+        check_outputs([(json_option, json_path)])
+        check_outputs([(plot_option, plot_path)], [*inputs, (json_option, json_path)])
+        record = read_record(json_path, campaign)
+    else:
+        check_outputs([(json_option, json_path), ("checkpoint", checkpoint_path(json_path)),
+                       (plot_option, plot_path)], inputs)
+        try:
+            record = calibrate(campaign, json_path=json_path, resume=args.resume, log=log)
+        except KeyboardInterrupt:
+            kept = checkpoint_path(json_path)
+            raise Interrupted(f"interrupted; {kept} keeps the last finished step: continue with "
+                              "--resume" if kept.exists() else
+                              "interrupted before the first step; nothing written") from None
+    try:
+        tmp = staged(plot_path, lambda tmp: plot_fit(Misfit(campaign), record, tmp))
+    except KeyboardInterrupt:
+        raise Interrupted(f"interrupted while drawing {plot_path}; the record {json_path} is "
+                          "whole: redraw the plot with --plot-only") from None
+    except ValueError as err:
+        raise ValueError(f"{plot_path}: cannot draw the plot: {err}; the record {json_path} is "
+                         "written: redraw with --plot-only") from None
+    commit(tmp, plot_path)
+    if args.plot_only:
+        log(f"jaxflow calibrate: redrew {plot_path} from {json_path}")
+        return 0
     shown = ", ".join(
         f"{n} = {v:.6g}" + (f" ± {record['uncertainty'][n]:.2g}"
                             if record["uncertainty"][n] is not None else " (unconstrained)")
@@ -211,12 +252,15 @@ def run_calibrate(args, log):
 def run_figures(args, log):
     from jaxflow.figures import make_all
 
+    if args.out == "":
+        raise ValueError("--out is empty; give a folder")
     out = os.path.abspath(args.out)
     if os.path.exists(out) and not os.path.isdir(out):
         raise ValueError(f"--out = {args.out!r} exists and is not a folder")
     try:
         os.makedirs(os.path.dirname(out), exist_ok=True)
-        stage = tempfile.mkdtemp(prefix=".jaxflow-figures-", dir=os.path.dirname(out))
+        clean_stale(os.path.dirname(out))
+        stage = tempfile.mkdtemp(prefix=staging_prefix("figures-"), dir=os.path.dirname(out))
     except OSError as err:
         raise ValueError(f"--out = {args.out!r}: cannot create it ({err.strerror})") from None
     start = time.perf_counter()
@@ -224,12 +268,15 @@ def run_figures(args, log):
         results = make_all(stage, log)
         for record in results.values():
             record["png"] = os.path.join(out, os.path.basename(record["png"]))
-        with open(os.path.join(stage, "figures.json"), "w") as f:
-            json.dump({"source": "jaxflow figures: model curves recomputed; experimental values "
-                       "are Table 1 stopping times only", **results}, f, indent=1)
+        _dump_json({"source": "jaxflow figures: model curves recomputed; experimental values "
+                    "are Table 1 stopping times only", **results},
+                   os.path.join(stage, "figures.json"))
         os.makedirs(out, exist_ok=True)
         for name in os.listdir(stage):
             os.replace(os.path.join(stage, name), os.path.join(out, name))
+    except OSError as err:  # disk full, permissions: nothing is moved into --out
+        raise ValueError(f"--out = {args.out!r}: cannot write the figures "
+                         f"({err.strerror or err})") from None
     finally:
         for name in os.listdir(stage):
             os.unlink(os.path.join(stage, name))
@@ -242,7 +289,7 @@ def run_figures(args, log):
 def run_bench(args, log):
     from jaxflow import bench
 
-    _check_output_path(args.json)
+    check_outputs(_outputs(args, "json"))
     record = bench.run(quick=args.quick, log=log)
     f, g = record["forward"], record["gradient"]
     c = (f"C {f['c_ms']:.1f} ms, JAX/C = {f['ratio_vs_c']:.2f}" if f["c_ms"] is not None
@@ -250,11 +297,8 @@ def run_bench(args, log):
     log(f"jaxflow bench: forward JAX {f['jax_ms']:.1f} ms, {c}, NumPy {f['numpy_ms']:.0f} ms; "
         f"value_and_grad / value = {g['ratio_value_and_grad_vs_value']:.2f}; batch of "
         f"{record['batch']['size']}: {record['batch']['per_simulation_ms']:.1f} ms per run")
-    if args.json:
-        def dump(tmp):
-            with open(tmp, "w") as out:
-                json.dump(record, out, indent=1)
-        os.replace(staged(args.json, dump), args.json)
+    if args.json is not None:
+        commit(staged(args.json, lambda tmp: _dump_json(record, tmp)), args.json)
         log(f"jaxflow bench: wrote {args.json}")
     else:
         print(json.dumps(record, indent=1))
@@ -275,6 +319,15 @@ def main(argv=None):
     except ValueError as err:
         print(f"jaxflow {args.command}: error: {one_line(err)}", file=sys.stderr)
         return 2
+    except ARITHMETIC as err:  # see ARITHMETIC: an input the planner cannot compute with
+        print(f"jaxflow {args.command}: error: the inputs are beyond what jaxflow can compute "
+              f"({type(err).__name__}: {one_line(err)}); check h, b0, nz and courant",
+              file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, Interrupted) as err:  # Ctrl-C: one line, exit 128 + SIGINT
+        message = str(err) if isinstance(err, Interrupted) else "interrupted; nothing written"
+        print(f"jaxflow {args.command}: {one_line(message)}", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import pathlib
+import re
 
 from jaxflow.calibrate.data import check_scene, load_dataset
 from jaxflow.calibrate.tomlcheck import Located, finite_number, show
@@ -13,6 +14,9 @@ from jaxflow.timegrid import MAX_IMPLICIT_COURANT, PRESETS
 FREE = {"constant": ("nu", "delta_deg"), "mu-i": ("delta_deg", "mu2_deg")}
 UNITS = {"nu": "m^2/s", "delta_deg": "deg", "mu2_deg": "deg"}
 DEFAULT_DELTA_DEG = 26.0
+# scene inputs that only one rheology reads: fixing them under the other one would be ignored
+RHEOLOGY_ONLY = {"nu": "constant", "mu2_deg": "mu-i", "I0": "mu-i", "d": "mu-i", "phi": "mu-i"}
+MESSAGE = 330  # characters at most of a planning error quoted after the campaign's file and line
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,7 +100,14 @@ def load_campaign(path) -> Campaign:
         toml.fail("parameters", "[parameters] must name at least one free parameter")
     toml.check_keys(params, FREE[rheology], f"[parameters] (rheology {rheology})")
     fixed = dict(toml.table(doc, "fixed", "the campaign file"))
-    check_scene(toml, fixed, "[fixed]", base=dataset.scene)
+    h = check_scene(toml, fixed, "[fixed]", base=dataset.scene)
+    for key in fixed:
+        if RHEOLOGY_ONLY.get(key, rheology) != rheology:
+            toml.fail(key, f"{key} in [fixed] does not apply to rheology {rheology} (it is read "
+                      f"by rheology {RHEOLOGY_ONLY[key]} only); remove it",
+                      (toml.line_of("fixed") or 1) - 1)
+    if "h" in fixed:
+        _check_data_below(toml, dataset, h)
     free = []
     for name, spec in params.items():
         line = toml.line_of(name) or 1  # 1-based; searches below start at that line
@@ -138,7 +149,92 @@ def load_campaign(path) -> Campaign:
                         nz=nz, courant=courant, free=tuple(free), fixed=fixed, steps=steps,
                         tolerance=tolerance, stepping=stepping)
     _check_friction(toml, campaign)
+    _check_plans(toml, campaign)
     return campaign
+
+
+def _check_data_below(toml, dataset, h):
+    """Every observed b and Z lies in the layer: 0 <= b, Z <= h (a [fixed] h may be lower than
+    the data set's, which the data were checked against)."""
+    for kind, observations, column in (("b", dataset.interface, "b"),
+                                       ("Z", dataset.velocity, "Z")):
+        for o in observations:
+            top = float(getattr(o, column).max())
+            if top > h:
+                toml.fail("h", f"h = {h:g} m in [fixed] is below the data: {o.file} has "
+                          f"{kind} = {top:g} m; every b and Z must be <= h",
+                          (toml.line_of("fixed") or 1) - 1)
+
+
+def _one_slope(campaign, theta, stops=True, **settings):
+    d = campaign.dataset
+    dataset = dataclasses.replace(
+        d, interface=tuple(o for o in d.interface if o.theta_deg == theta),
+        velocity=tuple(o for o in d.velocity if o.theta_deg == theta),
+        stopping_time=tuple(o for o in d.stopping_time if o.theta_deg == theta) if stops else ())
+    return dataclasses.replace(campaign, dataset=dataset, **settings)
+
+
+def _plans(campaign):
+    """None if every run of ``campaign`` can be planned, else the error."""
+    from jaxflow.calibrate.model import Misfit
+
+    try:
+        Misfit(campaign)
+    except (ValueError, ArithmeticError) as err:
+        return err
+    return None
+
+
+def _check_plans(toml, campaign):
+    """Plan the run of each slope now (planning compiles nothing): a campaign that the solver
+    cannot run fails here, at the line of the likeliest cause, not later without a file name."""
+    for theta in campaign.dataset.slopes:
+        err = _plans(_one_slope(campaign, theta))
+        if err is not None:
+            key, hint = _planning_cause(campaign, theta, err)
+            toml.fail(key, f"theta = {theta:g} deg: {_readable(err, hint)}")
+
+
+def _planning_cause(campaign, theta, err):
+    """(key of the campaign whose line is shown, advice) for a planning error at ``theta``."""
+    message = str(err)
+    if "time steps" in message:  # more steps than allowed: find the setting that avoids it
+        preset = PRESETS["default"]
+        if campaign.courant < preset["courant"] and _plans(
+                _one_slope(campaign, theta, courant=preset["courant"])) is None:
+            return "courant", f"raise courant (the default preset's is {preset['courant']:g})"
+        if campaign.nz > preset["nz"] and _plans(
+                _one_slope(campaign, theta, nz=preset["nz"])) is None:
+            return "nz", "use fewer cells (nz)"
+        if any(o.theta_deg == theta for o in campaign.dataset.stopping_time) and _plans(
+                _one_slope(campaign, theta, stops=False)) is None:
+            return "delta_deg", ("the run lasts until the layer stops at the slowest corner of "
+                                 "the bounds: raise delta_deg's lower bound or use fewer cells "
+                                 "(nz)")
+        last = max([0.0, *(float(o.t[-1]) for o in campaign.dataset.interface
+                           if o.theta_deg == theta),
+                    *(o.time for o in campaign.dataset.velocity if o.theta_deg == theta)])
+        return "dataset", (f"the run must reach the last observation, t = {last:g} s: use fewer "
+                           "cells (nz) or lower the viscosity's upper bound")
+    for key in ("courant", "nz", *sorted(campaign.fixed), "h", "b0", "initial_profile"):
+        if re.search(rf"\b{re.escape(key)} =", message):
+            return key if key in ("courant", "nz") or key in campaign.fixed else "dataset", ""
+    return "campaign", ""
+
+
+def _readable(err, hint):
+    """One short line: huge integers as 1.7e+299, advice meant for a t_end (which campaigns do
+    not have) replaced by ``hint``, at most about MESSAGE characters."""
+    text = " ".join(str(err).split())
+    if isinstance(err, ArithmeticError):
+        text = f"planning failed ({type(err).__name__}: {text})"
+    text = re.sub(r"\d{10,}", lambda m: f"{float(m.group()):.3g}", text)
+    if hint:
+        text = re.sub(r"[:;] use fewer cells or a shorter t_end$", "", text).replace("t_end", "t")
+    room = max(MESSAGE - len(hint), 80)
+    text = text if len(text) <= room else text[:room - 3] + "..."
+    return f"{text}; {hint}" if hint else text
 
 
 def _check_friction(toml, c):

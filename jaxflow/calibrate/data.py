@@ -21,6 +21,11 @@ PROFILES = ("linear", "exponential", "bagnold")
 MAX_TIME = 1000.0  # s: anything later is taken for a unit error
 MAX_SPEED = 50.0  # m/s: likewise
 DEFAULT_H, DEFAULT_B0 = 0.02, 0.005  # m: the scene defaults of calibrate.model.DEFAULTS
+# A sigma below this fraction of its quantity's range (h, MAX_SPEED, MAX_TIME) weighs a residual
+# by more than 1e24: the misfit of a few thousand such residuals still fits a float64, smaller
+# ones overflow it (sigma = 1e-300 gave an infinite misfit and NaN parameters)
+SIGMA_FLOOR = 1e-12
+EXCERPT = 30  # characters of a data file quoted in a message: enough to see a wrong header
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,6 +77,14 @@ class Dataset:
                                              *self.stopping_time)})
 
     @property
+    def files(self):
+        """The manifest and every CSV it names (absolute paths), each once."""
+        folder = pathlib.Path(self.path)
+        names = dict.fromkeys(["manifest.toml", *(o.file for o in (*self.interface,
+                                                                  *self.velocity))])
+        return tuple(str(folder / name) for name in names)
+
+    @property
     def n_observations(self):
         return (sum(len(o.t) for o in self.interface) + sum(len(o.Z) for o in self.velocity)
                 + len(self.stopping_time))
@@ -94,7 +107,8 @@ def read_two_columns(path, header, ranges):
         if not seen_header:
             if [c.lower() for c in cells] != [name.lower() for name in header]:
                 raise ValueError(f"{name_}:{number}: header must be '{','.join(header)}', found "
-                                 f"{show(line)} (add a header line to a digitiser export)")
+                                 f"{show(line, EXCERPT)} (add a header line to a digitiser "
+                                 "export)")
             seen_header = True
             continue
         if len(cells) != 2:
@@ -104,7 +118,7 @@ def read_two_columns(path, header, ranges):
             try:
                 v = float(cell)
             except ValueError:
-                raise ValueError(f"{name_}:{number}: {name} = {show(cell)} is not a "
+                raise ValueError(f"{name_}:{number}: {name} = {show(cell, EXCERPT)} is not a "
                                  "number") from None
             if not math.isfinite(v):
                 raise ValueError(f"{name_}:{number}: {name} = {_cut(cell)} is not finite; "
@@ -204,6 +218,7 @@ def load_dataset(folder) -> Dataset:
         theta = toml.number(item, "theta_deg", "[[interface]]", 0.0, 90.0, low_open=True,
                             high_open=True, after=at)
         sigma = toml.number(item, "sigma", "[[interface]]", 0.0, h, low_open=True, after=at)
+        _check_sigma(toml, sigma, "[[interface]]", h, "m", at)
         threshold = toml.number(item, "threshold", "[[interface]]", 0.0, MAX_SPEED,
                                 required=False, low_open=True, after=at)
         t, b = read_two_columns(_file(toml, folder, item, "interface", at), ("t", "b"),
@@ -217,6 +232,7 @@ def load_dataset(folder) -> Dataset:
         time = toml.number(item, "time", "[[velocity]]", 0.0, MAX_TIME, after=at)
         sigma = toml.number(item, "sigma", "[[velocity]]", 0.0, MAX_SPEED, low_open=True,
                             after=at)
+        _check_sigma(toml, sigma, "[[velocity]]", MAX_SPEED, "m/s", at)
         Z, U = read_two_columns(_file(toml, folder, item, "velocity", at), ("Z", "U"),
                                 ((0.0, h), (-MAX_SPEED, MAX_SPEED)))
         velocity.append(VelocityObservation(theta, time, Z, U, sigma, item["file"]))
@@ -230,6 +246,7 @@ def load_dataset(folder) -> Dataset:
                             after=at)
         sigma = toml.number(item, "sigma", "[[stopping_time]]", 0.0, MAX_TIME, low_open=True,
                             after=at)
+        _check_sigma(toml, sigma, "[[stopping_time]]", MAX_TIME, "s", at)
         stops.append(StoppingTimeObservation(theta, value, sigma))
     facts = tuple(entries("fact"))
     for k, item in enumerate(facts):
@@ -241,6 +258,13 @@ def load_dataset(folder) -> Dataset:
     return Dataset(name=head["name"], source=head["source"], synthetic=head["synthetic"],
                    scene=scene, interface=tuple(interface), velocity=tuple(velocity),
                    stopping_time=tuple(stops), facts=facts, path=str(folder))
+
+
+def _check_sigma(toml, sigma, context, scale, unit, at):
+    if sigma < SIGMA_FLOOR * scale:
+        toml.fail("sigma", f"sigma = {sigma:g} in {context} is out of range: its weight "
+                  f"1/sigma^2 overflows the misfit; valid range [{SIGMA_FLOOR * scale:g}, "
+                  f"{scale:g}] {unit}", at)
 
 
 def _nth_table_line(toml, kind, k):
@@ -256,6 +280,13 @@ def _file(toml, folder, item, kind, at):
     if not isinstance(name, str) or not name:
         toml.fail(kind, f"[[{kind}]] needs a 'file' naming its CSV", at)
     path = folder / name
+    try:  # resolved, symlinks too: a data set reads only its own folder
+        inside = path.resolve().is_relative_to(folder.resolve())
+    except (OSError, RuntimeError, ValueError):  # a loop, a NUL: not found below
+        inside = True
+    if not inside:
+        toml.fail("file", f"file = {show(name)} leads outside the data set folder "
+                  f"{show_path(folder)}; keep the CSV files in it", at)
     if not path.is_file():
         toml.fail("file", f"file = {show(name)}: {show_path(path)}: file not found", at)
     return path

@@ -11,6 +11,15 @@ gradient in the unconstrained variables falls below 1e-10 in norm. A point that 
 parameter on a bound is restarted once from the middle of that parameter's range (the transform is
 flat at the bounds, so L-BFGS can stall there with the optimum inside); the history marks it.
 
+Failures are loud: a misfit, gradient or parameter that is not finite (a sigma that overflows the
+weights, a profile that underflows) stops the fit with one line naming the residuals that caused
+it, and no record is written.
+
+Checkpoints (``<json>.checkpoint.npz``, one per step) hold the optimiser state, the history, the
+wall time spent so far and the sha256 of the campaign file, of each data set file and of the
+numerical settings (the planned time grid of every slope): ``resume`` refuses a checkpoint whose
+digests differ, naming what changed, and any file that is not such a checkpoint.
+
 Uncertainty: Gauss-Newton. With J the Jacobian of the weighted residuals with respect to the
 parameters in physical units (forward mode, one column per parameter), the covariance is
 (J^T J)^{-1}, exact for a linear model and Gaussian errors whose sigmas are right; the reduced
@@ -20,6 +29,7 @@ not constrain: the record says so and gives the null direction.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import pathlib
@@ -36,13 +46,85 @@ from jaxflow.calibrate.model import Misfit
 
 GRADIENT_TOLERANCE = 1e-10
 BOUND_FRACTION = 1e-6  # a parameter within this fraction of its range from a bound is on it
+# |x| at most this: an initial value next to a bound (x = -inf in the sigmoid of float64 for
+# nu = 1.0000000000000002e-05 in [1e-5, 1e-4]) starts sigmoid(-10) = 4.5e-5 of its range inside
+# instead, where the transform is not yet so flat that L-BFGS cannot leave it
+X_LIMIT = 10.0
 
 
 def write_json(path, record):
     def dump(tmp):
         with open(tmp, "w") as f:
-            json.dump(record, f, indent=1)
+            json.dump(record, f, indent=1, allow_nan=False)
     atomic_write(path, dump)
+
+
+def checkpoint_path(json_path):
+    return pathlib.Path(str(json_path) + ".checkpoint.npz")
+
+
+def _init(opt, x):
+    """opt.init(x) with strongly typed leaves: the state the step returns is strongly typed, and
+    a weak-typed initial state (the line search's info) would make the jitted step compile twice."""
+    return jax.tree.map(lambda a: jnp.asarray(a, dtype=a.dtype), opt.init(x))
+
+
+def _sha256(path):
+    try:
+        return hashlib.sha256(pathlib.Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def fingerprint(campaign, misfit):
+    """What a checkpoint belongs to: sha256 of the campaign file, of each data set file, and of
+    the numerical settings (economical runs, x64, every slope's planned time grid)."""
+    settings = {"nz": campaign.nz, "courant": campaign.courant, "stepping": campaign.stepping,
+                "economical": misfit.economical, "x64": bool(jax.config.jax_enable_x64),
+                "time grids": [repr(g["plan"]) for g in misfit.groups]}
+    return {"campaign file": _sha256(campaign.path),
+            **{f"data set file {pathlib.Path(f).name}": _sha256(f)
+               for f in getattr(campaign.dataset, "files", ())},
+            **{f"setting {k}": hashlib.sha256(json.dumps(v).encode()).hexdigest()
+               for k, v in settings.items()}}
+
+
+def _labels(misfit):
+    """A name for each residual, in the order of Misfit.residuals_physical."""
+    out = []
+    for g in misfit.groups:
+        theta = g["theta"]
+        for o in g["interface"]:
+            out += [f"b(t) of {o.file} (theta {theta:g} deg, sigma {o.sigma:g} m)"] * len(o.t)
+        for o in g["velocity"]:
+            out += [f"U(Z) of {o.file} (theta {theta:g} deg, sigma {o.sigma:g} m/s)"] * len(o.Z)
+        for o in g["stops"]:
+            out.append(f"the stopping time at theta {theta:g} deg (sigma {o.sigma:g} s)")
+    return out
+
+
+def _not_finite(misfit, where, values, residuals=None, jacobian=None, what="the misfit"):
+    """The one-line ValueError for a non-finite misfit, gradient or parameter, naming the
+    observation whose residual (or its derivative) is the cause."""
+    shown = ", ".join(f"{n} = {v:.6g}" for n, v in zip(misfit.names, values, strict=True))
+    cause = ""
+    labels = _labels(misfit)
+    if residuals is not None and len(labels) == np.size(residuals):
+        r = np.asarray(residuals, dtype=float)
+        rows = (np.isfinite(np.asarray(jacobian)).all(axis=1) if jacobian is not None
+                else np.ones(r.size, bool))
+        if not np.isfinite(r).all():
+            k = int(np.argmin(np.isfinite(r)))
+            cause = f": the residual of {labels[k]} is {r[k]:.3g}"
+        elif not np.isfinite(r @ r):  # every residual finite, the sum of their squares not
+            k = int(np.argmax(np.abs(r)))
+            cause = f": the squares of the residuals overflow ({labels[k]}: {r[k]:.3g})"
+        elif not rows.all():
+            k = int(np.argmin(rows))
+            cause = f": the derivative of the residual of {labels[k]} is not finite"
+    return ValueError(f"{misfit.campaign.path}: {where}: {what} is not finite at {shown}"
+                      f"{cause}; check the sigmas and the [scene]/[fixed] inputs (no record "
+                      "written)")
 
 
 def uncertainty(J):
@@ -69,7 +151,15 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
     misfit = Misfit(campaign, economical=economical)
     names = misfit.names
     p0 = misfit.initial()
-    x0 = misfit.to_unconstrained(p0)
+    with np.errstate(divide="ignore"):  # an initial value next to a bound: x = +-inf
+        x0 = misfit.to_unconstrained(p0)
+    if not bool(jnp.all(jnp.abs(x0) <= X_LIMIT)):
+        x0 = jnp.clip(x0, -X_LIMIT, X_LIMIT)
+        moved = p0
+        p0 = np.asarray(misfit.to_physical(x0))
+        log("jaxflow calibrate: " + ", ".join(
+            f"initial {n} = {a:.17g} is next to a bound: starting at {b:.6g}"
+            for n, a, b in zip(names, moved, p0, strict=True) if a != b))
 
     opt = optax.lbfgs()
     # residuals and their Jacobian (one compiled program for every slope): the initial gradient,
@@ -85,36 +175,53 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
         value = optax.tree_utils.tree_get(state, "value")
         return optax.apply_updates(x, updates), state, value, grad
 
+    # the checkpoint is read before anything compiles: a wrong one fails at once
+    checkpoint = checkpoint_path(json_path) if json_path else None
+    stamp = fingerprint(campaign, misfit)
+    x, state, done, history, spent = x0, _init(opt, x0), 0, [], 0.0
+    if resume:
+        if checkpoint is None or not checkpoint.exists():
+            raise ValueError(f"--resume: no checkpoint {str(checkpoint)!r} to resume from")
+        x, state, done, history, spent = _load_checkpoint(checkpoint, state, names, stamp,
+                                                          campaign.steps)
+
     log(f"jaxflow calibrate: {campaign.path}: {len(campaign.dataset.slopes)} slopes, "
         f"{campaign.dataset.n_observations} observations, free {', '.join(names)}; compiling ...")
     r0, J0 = (np.asarray(a) for a in linearised(jnp.asarray(p0)))
     f0, g0 = r0 @ r0, 2.0 * J0.T @ r0  # the misfit and its gradient in physical units
+    if not (np.isfinite(f0) and np.isfinite(g0).all()):
+        raise _not_finite(misfit, "initial parameters", p0, r0, J0,
+                          "the misfit" if not np.isfinite(f0) else "its gradient")
     initial = {"parameters": dict(zip(names, p0.tolist(), strict=True)), "misfit": float(f0),
                "gradient": dict(zip(names, g0.tolist(), strict=True))}
     log(f"jaxflow calibrate: initial misfit {float(f0):.6g} (after "
         f"{time.perf_counter() - start:.1f} s)")
-
-    checkpoint = pathlib.Path(str(json_path) + ".checkpoint.npz") if json_path else None
-    x, state, done, history = x0, opt.init(x0), 0, []
     if resume:
-        if checkpoint is None or not checkpoint.exists():
-            raise ValueError(f"--resume: no checkpoint {str(checkpoint)!r} to resume from")
-        x, state, done, history = _load_checkpoint(checkpoint, state, names)
-        log(f"jaxflow calibrate: resumed at step {done}, misfit {history[-1]['misfit']:.6g}")
+        log(f"jaxflow calibrate: resumed at step {done}, misfit {history[-1]['misfit']:.6g}"
+            if history else "jaxflow calibrate: resumed before the first step")
 
     converged = False
     previous = history[-1]["misfit"] if history else float(f0)
     for k in range(done, campaign.steps):
+        x_before = x
         x, state, value, grad = step(x, state)
         value = float(value)
         p = np.asarray(misfit.to_physical(x))
         gnorm = float(jnp.linalg.norm(grad))
+        if not (math.isfinite(value) and math.isfinite(gnorm) and np.isfinite(p).all()):
+            at = np.asarray(misfit.to_physical(x_before)) if not np.isfinite(p).all() else p
+            r_at, J_at = ((np.asarray(a) for a in linearised(jnp.asarray(at)))
+                          if np.isfinite(at).all() else (None, None))
+            what = ("the misfit" if not math.isfinite(value) else "its gradient"
+                    if not math.isfinite(gnorm) else "the next L-BFGS point")
+            raise _not_finite(misfit, f"step {k + 1}", at, r_at, J_at, what)
         history.append({"step": k + 1, "misfit": value,
                         "parameters": dict(zip(names, p.tolist(), strict=True))})
         shown = ", ".join(f"{n} = {v:.6g}" for n, v in zip(names, p, strict=True))
         log(f"step {k + 1:4d}/{campaign.steps}  misfit {value:.6g}  {shown}  |grad| {gnorm:.2e}")
         if checkpoint and (k + 1) % checkpoint_every == 0:
-            _save_checkpoint(checkpoint, x, state, k + 1, history)
+            _save_checkpoint(checkpoint, x, state, k + 1, history, stamp,
+                             spent + time.perf_counter() - start)
         change = abs(previous - value) / max(abs(previous), 1e-300)
         if (change < campaign.tolerance and k > 0) or gnorm < GRADIENT_TOLERANCE:
             # A parameter pinned on a bound has a vanishing gradient in x (the sigmoid is flat
@@ -128,7 +235,7 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
                 log(f"jaxflow calibrate: {', '.join(moved)} on a bound; restarting L-BFGS from "
                     "the middle of its range")
                 x = jnp.where(jnp.asarray(pinned), 0.0, x)
-                state, previous = opt.init(x), math.inf
+                state, previous = _init(opt, x), math.inf
                 continue
             converged = True
             break
@@ -137,6 +244,9 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
     p = np.asarray(misfit.to_physical(x)) if history else p0
     r, J = (np.asarray(a) for a in linearised(jnp.asarray(p)))
     final = float(r @ r)
+    if not (math.isfinite(final) and np.isfinite(J).all()):
+        raise _not_finite(misfit, "the final parameters", p, r, J,
+                          "the misfit" if not math.isfinite(final) else "its Jacobian")
     se, corr, null = uncertainty(J)
     n_obs = int(J.shape[0])
     dof = max(n_obs - len(names), 1)
@@ -152,7 +262,7 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
         "correlation": corr.tolist() if corr is not None else None,
         "unconstrained_direction": null,
         "n_observations": n_obs, "reduced_chi2": final / dof,
-        "history": history, "wall_time_s": time.perf_counter() - start,
+        "history": history, "wall_time_s": spent + time.perf_counter() - start,
         "misfit_definition": "sum over observations of ((model - data) / sigma)^2",
         "optimizer": "optax.lbfgs (zoom line search), bounds by sigmoid (log-sigmoid for nu)",
     }
@@ -163,25 +273,100 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
     return record
 
 
-def _save_checkpoint(path, x, state, step, history):
+def _save_checkpoint(path, x, state, step, history, stamp, elapsed):
     leaves = jax.tree_util.tree_leaves(state)
     arrays = {f"leaf{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)}
 
     def write(tmp):
         with open(tmp, "wb") as f:
-            np.savez(f, x=np.asarray(x), step=step, history=json.dumps(history), **arrays)
+            np.savez(f, x=np.asarray(x), step=step, history=json.dumps(history),
+                     fingerprint=json.dumps(stamp), elapsed=float(elapsed), **arrays)
     atomic_write(path, write)
 
 
-def _load_checkpoint(path, template, names):
-    with np.load(path) as data:
-        leaves, treedef = jax.tree_util.tree_flatten(template)
-        stored = [data[f"leaf{i}"] for i in range(len(leaves))]
-        state = jax.tree_util.tree_unflatten(
-            treedef, [jnp.asarray(s, dtype=leaf.dtype) for s, leaf in zip(stored, leaves,
-                                                                           strict=True)])
-        history = json.loads(str(data["history"]))
-        if history and list(history[-1]["parameters"]) != list(names):
-            raise ValueError(f"--resume: {path} belongs to a campaign with parameters "
-                             f"{list(history[-1]['parameters'])}, not {list(names)}")
-        return jnp.asarray(data["x"]), state, int(data["step"]), history
+class _Foreign(Exception):
+    """A checkpoint file that is not what jaxflow writes."""
+
+
+def _load_checkpoint(path, template, names, stamp, max_steps):
+    """(x, state, step, history, elapsed [s]) from ``path``; a one-line ValueError for a file
+    that is not a checkpoint of this campaign (garbage, truncated, foreign, a folder, a digest
+    that differs)."""
+    shown = str(path) if str(path).isprintable() else repr(str(path))
+    if not path.is_file() and path.exists():  # a FIFO would block np.load
+        raise ValueError(f"--resume: {shown}: not a jaxflow checkpoint (not a regular file)")
+    try:
+        with open(path, "rb") as f, np.load(f, allow_pickle=False) as data:
+            stored = {key: data[key] for key in data.files}
+    except Exception as err:  # BadZipFile, IsADirectoryError, a pickle, an .npy, ...
+        raise ValueError(f"--resume: {shown}: not a jaxflow checkpoint "
+                         f"({type(err).__name__}: {_cut(err)})") from None
+    try:
+        theirs = json.loads(str(_scalar(stored, "fingerprint")))
+        if not isinstance(theirs, dict):
+            raise _Foreign("fingerprint is not a table")
+    except (_Foreign, ValueError, TypeError) as err:
+        raise ValueError(f"--resume: {shown}: not a checkpoint of this jaxflow (no digest of "
+                         f"its campaign: {_cut(err)}); start again without --resume") from None
+    changed = [k for k in sorted(set(stamp) | set(theirs)) if stamp.get(k) != theirs.get(k)]
+    if changed:
+        named = ", ".join(changed[:3]) + (", ..." if len(changed) > 3 else "")
+        raise ValueError(f"--resume: {shown} belongs to another campaign: {named} changed since "
+                         "it was written; start again without --resume (or give another --json)")
+    try:
+        return _checkpoint_contents(stored, template, names, max_steps)
+    except (_Foreign, ValueError, TypeError, KeyError, IndexError, AttributeError) as err:
+        raise ValueError(f"--resume: {shown}: not a valid jaxflow checkpoint "
+                         f"({type(err).__name__}: {_cut(err)})") from None
+
+
+def _cut(err, limit=80):
+    text = " ".join(str(err).split())
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def _scalar(stored, key):
+    if key not in stored:
+        raise _Foreign(f"no '{key}'")
+    value = stored[key]
+    if value.shape != ():
+        raise _Foreign(f"'{key}' has shape {value.shape}")
+    return value[()]
+
+
+def _checkpoint_contents(stored, template, names, max_steps):
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    expected = {"x", "step", "history", "fingerprint", "elapsed",
+                *(f"leaf{i}" for i in range(len(leaves)))}
+    if set(stored) != expected:
+        raise _Foreign(f"arrays {sorted(set(stored) ^ expected)[:4]} unexpected or missing")
+    state_leaves = []
+    for i, leaf in enumerate(leaves):
+        s = stored[f"leaf{i}"]
+        if s.shape != leaf.shape or s.dtype.kind not in "biuf":
+            raise _Foreign(f"leaf{i} is {s.dtype}{list(s.shape)}, expected "
+                           f"{leaf.dtype}{list(leaf.shape)}")
+        state_leaves.append(jnp.asarray(s, dtype=leaf.dtype))
+    x = stored["x"]
+    if x.shape != (len(names),) or x.dtype.kind != "f" or not np.isfinite(x).all():
+        raise _Foreign(f"x is {x.dtype}{list(x.shape)}, expected {len(names)} finite numbers")
+    step = _scalar(stored, "step")
+    elapsed = float(_scalar(stored, "elapsed"))
+    if stored["step"].dtype.kind not in "iu" or not 0 <= int(step) <= max_steps:
+        raise _Foreign(f"step = {step} is not an integer in [0, {max_steps}]")
+    if not (math.isfinite(elapsed) and elapsed >= 0.0):
+        raise _Foreign(f"elapsed = {elapsed}")
+    history = json.loads(str(_scalar(stored, "history")))
+    if not isinstance(history, list) or len(history) != int(step):
+        raise _Foreign(f"a history of {len(history) if isinstance(history, list) else '?'} "
+                       f"steps for step {step}")
+    for k, h in enumerate(history, start=1):
+        ok = (isinstance(h, dict) and h.get("step") == k
+              and isinstance(h.get("misfit"), float) and math.isfinite(h["misfit"])
+              and isinstance(h.get("parameters"), dict))
+        if not ok:
+            raise _Foreign(f"history entry {k} is malformed")
+        if list(h["parameters"]) != list(names):
+            raise _Foreign(f"its parameters {list(h['parameters'])} are not {list(names)}")
+    state = jax.tree_util.tree_unflatten(treedef, state_leaves)
+    return jnp.asarray(x), state, int(step), history, elapsed
