@@ -20,6 +20,7 @@ import re
 import shutil
 import tempfile
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
@@ -518,3 +519,203 @@ def test_resume_message_with_a_newline_in_the_path(tmp_path):
     code, err = run_quietly(["calibrate", "tiny.toml", "--json", "a\nb.json", "--resume",
                              "--quiet"], tmp_path)
     assert code == 2 and len(err) == 1, err
+
+
+# ---- output paths and checkpoints (issue 15) -----------------------------------------------------
+
+# A path check or a checkpoint load costs about a millisecond; a refused command line about 5 ms
+# (it loads the campaign first).
+PATH_EXAMPLES = 200
+CHECKPOINT_EXAMPLES = 200
+COLLISION_CLI_EXAMPLES = 25
+
+
+def path_folder(folder):
+    """Inputs (a campaign, a data set), spellings of them (symlink, hard link, ..), new names,
+    and paths that are no files: {spelling: the file it names, or None for new files}."""
+    folder = pathlib.Path(folder)
+    (folder / "ds").mkdir()
+    (folder / "sub").mkdir()
+    for name, text in (("c.toml", TINY_CAMPAIGN), ("ds/manifest.toml", TINY_SET),
+                       ("ds/b.csv", "t,b\n0.1,0.004\n")):
+        (folder / name).write_text(text)
+    os.symlink("c.toml", folder / "link.json")
+    os.symlink("sub/new.json", folder / "dangling.json")  # a link to a file not yet written
+    os.symlink("loop", folder / "loop")
+    os.link(folder / "ds" / "b.csv", folder / "hard.csv")
+    os.mkfifo(folder / "fifo")
+    return ("c.toml", "ds/manifest.toml", "ds/b.csv")
+
+
+OUTPUT_SPELLINGS = ["c.toml", "./c.toml", "sub/../c.toml", "link.json", "ds/b.csv",
+                    "ds/./manifest.toml", "hard.csv", "ds/../hard.csv", "a.json", "a.png",
+                    "./a.json", "sub/a.json", "sub/../a.json", "sub/new.json", "dangling.json",
+                    "new/deep/x.json", "b.json", "sub/b.png", "./sub/c.png", "new/x.png",
+                    "loop", "fifo", "", "sub", "sub/", "ds/", "c.toml/x"]
+
+
+def expected_refusal(folder, outputs, inputs):
+    """The oracle: True when an output is not a writable regular file, or two of the outputs and
+    inputs are one file (os.path.samefile for existing files, the resolved path for new ones)."""
+    def key(path):
+        full = os.path.join(folder, path)
+        if os.path.exists(full):
+            st = os.stat(full)
+            return ("file", st.st_dev, st.st_ino)
+        return ("new", os.path.realpath(full))
+    for path in outputs:
+        full = os.path.join(folder, path)
+        if (path == "" or path.endswith("/") or os.path.isdir(full) or path in ("loop", "fifo")
+                or path == "c.toml/x"):
+            return True
+    keys = [key(p) for p in (*inputs, *outputs)]
+    return len(set(keys)) < len(keys)
+
+
+@fuzz_settings(PATH_EXAMPLES)
+@given(st.lists(st.sampled_from(OUTPUT_SPELLINGS), min_size=1, max_size=2))
+def test_output_collisions_are_refused(outputs):
+    from jaxflow._files import check_outputs
+
+    with tempfile.TemporaryDirectory() as tmp, contextlib.chdir(tmp):
+        inputs = path_folder(tmp)
+        before = files_under(tmp)
+        refuse = expected_refusal(tmp, outputs, inputs)
+        event("refused" if refuse else "accepted")
+        try:
+            targets = check_outputs([(f"--out{k}", p) for k, p in enumerate(outputs)],
+                                    [("input", p) for p in inputs])
+        except ValueError as err:
+            assert refuse, (outputs, str(err))
+            assert len(str(err).splitlines()) == 1, str(err)
+        else:
+            assert not refuse, outputs
+            for path, final in zip(outputs, targets, strict=True):  # symlinks resolved
+                assert not os.path.islink(final) and final == os.path.realpath(path)
+        assert files_under(tmp) == before  # checking writes nothing
+
+
+@st.composite
+def colliding_line(draw):
+    """calibrate with --json and --plot of which one names an input or both the same file."""
+    same = {"c.toml": ["c.toml", "./c.toml", "sub/../c.toml", "link.json"],
+            "ds/b.csv": ["ds/b.csv", "hard.csv", "ds/../hard.csv"],
+            "ds/manifest.toml": ["ds/manifest.toml", "ds/./manifest.toml"],
+            "a.json": ["a.json", "./a.json", "sub/../a.json"]}
+    group = draw(st.sampled_from(sorted(same)))
+    first, second = (draw(st.sampled_from(same[group])) for _ in range(2))
+    if group != "a.json" and draw(st.booleans()):
+        second = draw(st.sampled_from(["r.json", "r.png", "sub/r.png"]))  # only one collides
+    pair = [first, second] if draw(st.booleans()) else [second, first]
+    argv = ["calibrate", "c.toml", "--json", pair[0], "--plot", pair[1], "--quiet"]
+    if draw(st.booleans()):
+        argv.append("--resume")
+    return argv
+
+
+@fuzz_settings(COLLISION_CLI_EXAMPLES)
+@given(colliding_line())
+def test_calibrate_refuses_colliding_outputs(argv):
+    import jaxflow.calibrate
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("the fit started before the output paths were checked")
+
+    with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as mp:
+        mp.setattr(jaxflow.calibrate, "calibrate", forbidden)
+        path_folder(tmp)
+        (pathlib.Path(tmp) / "c.toml").write_text(TINY_CAMPAIGN.replace('"tiny"', '"ds"'))
+        (pathlib.Path(tmp) / "ds" / "manifest.toml").write_text(
+            TINY_SET + '[[interface]]\ntheta_deg = 22.0\nfile = "b.csv"\nsigma = 1e-4\n')
+        before = {p: (pathlib.Path(tmp) / p).read_bytes() for p in files_under(tmp)
+                  if p not in ("loop", "fifo", "dangling.json")}
+        code, stderr = run_cli(argv, tmp)
+        assert code == 2 and "is the same file as" in stderr, stderr
+        assert len(stderr.strip().split("\n")) == 1, stderr
+        after = {p: (pathlib.Path(tmp) / p).read_bytes() for p in files_under(tmp)
+                 if p not in ("loop", "fifo", "dangling.json")}
+        assert after == before
+
+
+@pytest.fixture(scope="module")
+def checkpoint_bytes():
+    """(bytes of a valid checkpoint of two parameters at step 2, its optimiser state template,
+    the digests it was made with)."""
+    import jax.numpy as jnp
+    import optax
+
+    from jaxflow.calibrate import fit
+
+    template = fit._init(optax.lbfgs(), jnp.zeros(2))
+    stamp = {"campaign file": "0" * 64, "setting nz": "1" * 64}
+    history = [{"step": k, "misfit": 10.0 / k, "parameters": {"nu": 1e-5, "delta_deg": 26.0}}
+               for k in (1, 2)]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = pathlib.Path(tmp) / "r.json.checkpoint.npz"
+        fit._save_checkpoint(path, jnp.asarray([0.1, -0.2]), template, 2, history, stamp, 3.5)
+        return path.read_bytes(), template, stamp
+
+
+ARRAY_VALUES = [np.array(2), np.array(-1), np.array(10**12), np.array(2.5), np.array("x"),
+                np.array("[]"), np.array('{"a": 1}'), np.array([]), np.ones(2), np.ones((3, 3)),
+                np.array([np.nan, 0.0]), np.array([True, False]), np.array([1 + 2j, 0j]),
+                np.array(None, dtype=object), np.array([b"ab"]), np.zeros(2, np.int8)]
+
+
+@st.composite
+def checkpoint_garbage(draw, original):
+    """Bytes that a kill, a disk or another program can leave where a checkpoint belongs."""
+    kind = draw(st.sampled_from(["binary", "bytes", "truncated", "arrays", "arrays"]))
+    if kind == "binary":
+        return draw(st.binary(max_size=600))
+    if kind == "truncated":
+        return original[:draw(st.integers(0, len(original)))]
+    if kind == "bytes":  # bit flips: in the zip structure, or in the arrays (a CRC error)
+        data = bytearray(original)
+        for _ in range(draw(st.integers(1, 4))):
+            data[draw(st.integers(0, len(data) - 1))] ^= 1 << draw(st.integers(0, 7))
+        return bytes(data)
+    with np.load(io.BytesIO(original)) as data:
+        arrays = {k: data[k] for k in data.files}
+    for _ in range(draw(st.integers(1, 3))):
+        key = draw(st.sampled_from(sorted(arrays) + ["extra"]))
+        if draw(st.booleans()) and key in arrays:
+            del arrays[key]
+        else:
+            arrays[key] = draw(st.sampled_from(ARRAY_VALUES))
+    out = io.BytesIO()
+    np.savez(out, **arrays)
+    return out.getvalue()
+
+
+def test_checkpoint_loader_survives_garbage(checkpoint_bytes):
+    from jaxflow.calibrate import fit
+
+    original, template, stamp = checkpoint_bytes
+    names = ("nu", "delta_deg")
+
+    @fuzz_settings(CHECKPOINT_EXAMPLES)
+    @given(checkpoint_garbage(original))
+    def load(contents):
+        with tempfile.TemporaryDirectory() as tmp:
+            path = pathlib.Path(tmp) / "r.json.checkpoint.npz"
+            path.write_bytes(contents)
+            try:
+                x, state, step, history, elapsed = fit._load_checkpoint(path, template, names,
+                                                                        stamp, 10)
+            except ValueError as err:
+                message = str(err)
+                assert type(err) is ValueError and len(message.splitlines()) == 1, message
+                assert str(path) in message, message
+                event(re.sub(r"^.*?npz:? ", "", message)[:30])
+                return
+            event("loaded")
+            assert x.shape == (2,) and np.isfinite(np.asarray(x)).all()
+            assert 0 <= step <= 10 and len(history) == step and elapsed >= 0.0
+
+    load()
+    # the unchanged bytes load: the fuzzer edits a real checkpoint, not one the loader refuses
+    with tempfile.TemporaryDirectory() as tmp:
+        path = pathlib.Path(tmp) / "c.npz"
+        path.write_bytes(original)
+        assert fit._load_checkpoint(path, template, names, stamp, 10)[2] == 2

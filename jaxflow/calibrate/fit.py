@@ -316,8 +316,8 @@ def _load_checkpoint(path, template, names, stamp, max_steps):
     try:
         return _checkpoint_contents(stored, template, names, max_steps)
     except (_Foreign, ValueError, TypeError, KeyError, IndexError, AttributeError) as err:
-        raise ValueError(f"--resume: {shown}: not a valid jaxflow checkpoint "
-                         f"({type(err).__name__}: {_cut(err)})") from None
+        reason = _cut(err) if isinstance(err, _Foreign) else f"{type(err).__name__}: {_cut(err)}"
+        raise ValueError(f"--resume: {shown}: not a valid jaxflow checkpoint ({reason})") from None
 
 
 def _cut(err, limit=80):
