@@ -41,6 +41,13 @@ def one_line(message):
     return str(message).replace("\r", "\\r").replace("\n", "\\n")
 
 
+def readable(message):
+    """:func:`one_line`, with integers of more than 15 digits (a step count of 1e302 was printed
+    with all its 303 digits) shown as 1.39e+302."""
+    return re.sub(r"(?<![\w.])\d{16,}(?![\w.])", lambda m: f"{float(m.group()):.3g}",
+                  one_line(message))
+
+
 class Interrupted(Exception):
     """Ctrl-C, with the line that says what was kept."""
 
@@ -57,8 +64,13 @@ def _outputs(args, *names):
 
 
 def _dump_json(record, tmp):
+    try:
+        text = json.dumps(record, indent=1, allow_nan=False)
+    except ValueError as err:  # a NaN or an infinity: refused, not written as a NaN token
+        raise ValueError(f"the results hold a number that is not finite ({err}); nothing "
+                         "written") from None
     with open(tmp, "w") as f:
-        json.dump(record, f, indent=1, allow_nan=False)
+        f.write(text)
 
 
 def _times(text):
@@ -301,7 +313,7 @@ def run_bench(args, log):
         commit(staged(args.json, lambda tmp: _dump_json(record, tmp)), args.json)
         log(f"jaxflow bench: wrote {args.json}")
     else:
-        print(json.dumps(record, indent=1))
+        print(json.dumps(record, indent=1, allow_nan=False))
     return 0
 
 
@@ -317,7 +329,7 @@ def main(argv=None):
             return run_bench(args, log)
         return run_simulate(args, log)
     except ValueError as err:
-        print(f"jaxflow {args.command}: error: {one_line(err)}", file=sys.stderr)
+        print(f"jaxflow {args.command}: error: {readable(err)}", file=sys.stderr)
         return 2
     except ARITHMETIC as err:  # see ARITHMETIC: an input the planner cannot compute with
         print(f"jaxflow {args.command}: error: the inputs are beyond what jaxflow can compute "

@@ -415,7 +415,8 @@ def enospc(*args, **kwargs):
 @pytest.mark.parametrize("target", ["json", "plot"])
 def test_disk_full_in_simulate_is_one_line(tmp_path, monkeypatch, target):
     if target == "json":
-        monkeypatch.setattr(json, "dump", enospc)
+        import jaxflow.cli
+        monkeypatch.setattr(jaxflow.cli, "_dump_json", enospc)
     else:
         import jaxflow.plotting
         monkeypatch.setattr(jaxflow.plotting, "plot_solution", enospc)
@@ -483,6 +484,17 @@ def test_extreme_thin_layer_is_one_line_not_a_zero_division(tmp_path):
     code, lines = cli(["simulate", "--h", "1e-300", "--b0", "0", "--quiet"], tmp_path)
     assert_one_error(code, lines, "beyond what jaxflow can compute")
     assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("args", [["--courant", "1e-300"], ["--t-end", "1e300"],
+                                  ["--h", "1e300", "--b0", "0"], ["--nu", "1e300"],
+                                  ["--h", "1e-300", "--b0", "0", "--rheology", "inviscid"]])
+def test_extreme_planner_inputs_give_one_short_line(tmp_path, args):
+    # a step count of 1.4e304 was printed with its 305 digits; dZ^2 overflowing (h = 1e300) or
+    # a step count of inf (nu = 1e300) raised OverflowError from timegrid.plan
+    code, lines = cli(["simulate", "--quiet", *args], tmp_path)
+    assert code == 2 and len(lines) == 1 and len(lines[0]) < 300, lines
+    assert not any(len(w) > 15 and w.isdigit() for w in lines[0].split()), lines
 
 
 def test_kill_ctrl_c_in_calibrate_keeps_the_checkpoint(tiny, monkeypatch):
