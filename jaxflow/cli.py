@@ -2,7 +2,9 @@
 
 Errors in the input end the program with exit code 2 and one line naming the parameter, its value
 and the valid range; no output file is written unless the whole run succeeded (files are written
-to a temporary name and renamed).
+to a temporary name and renamed). Output paths are checked before any work starts: an output on
+an input or on another output, a device or a FIFO is refused, a symlink is written through
+(:func:`jaxflow._files.check_outputs`). Ctrl-C prints one line and exits with 130.
 """
 
 from __future__ import annotations
