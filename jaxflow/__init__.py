@@ -24,12 +24,17 @@ from jaxflow.scene import source_term as source_term  # noqa: E402
 from jaxflow.simulate import simulate as simulate  # noqa: E402
 from jaxflow.simulate import simulate_batch as simulate_batch  # noqa: E402
 from jaxflow.solution import Solution as Solution  # noqa: E402
+from jaxflow.sources import Friction as Friction  # noqa: E402
+from jaxflow.sources import FrontPassage as FrontPassage  # noqa: E402
+from jaxflow.sources import SideWalls as SideWalls  # noqa: E402
+from jaxflow.sources import Tabulated as Tabulated  # noqa: E402
 from jaxflow.timegrid import Plan as Plan  # noqa: E402
 from jaxflow.timegrid import plan as plan  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "BagnoldProfile", "ConstantViscosity", "ExponentialProfile", "Inviscid", "LinearProfile", "MuI",
-    "Plan", "Scene", "Solution", "analytic", "plan", "simulate", "simulate_batch", "source_term",
+    "BagnoldProfile", "ConstantViscosity", "ExponentialProfile", "Friction", "FrontPassage",
+    "Inviscid", "LinearProfile", "MuI", "Plan", "Scene", "SideWalls", "Solution", "Tabulated",
+    "analytic", "plan", "simulate", "simulate_batch", "source_term",
 ]

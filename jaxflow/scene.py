@@ -19,6 +19,7 @@ from jaxflow.rheology import ConstantViscosity, MuI, Rheology
 from jaxflow.sources import Friction, Source, Tabulated
 
 GRAVITY = 9.81  # m/s^2, the value used in the paper
+MIN_THICKNESS, MAX_THICKNESS = 1e-9, 1e3  # m: the valid range of h
 
 #: Defaults of eq. (18) and section 3.2.
 DEFAULTS = dict(theta_deg=22.0, delta_deg=26.0, h=0.02, b0=0.005)
@@ -131,7 +132,9 @@ def validate(scene: Scene) -> Scene:
                   unit="deg")
     delta = check("delta", _degrees(scene.delta), 0.0, 90.0, low_open=True, high_open=True,
                   unit="deg")
-    h = check("h", scene.h, 0.0, low_open=True, unit="m")
+    # thinner than a nanometre or thicker than a kilometre is no granular layer, and dZ^2 would
+    # underflow or overflow in the schemes
+    h = check("h", scene.h, MIN_THICKNESS, MAX_THICKNESS, unit="m")
     check("b0", scene.b0, 0.0, h if h is not None else math.inf, high_open=True, unit="m")
     check("g", scene.g, 0.0, low_open=True, unit="m/s^2")
     if not isinstance(scene.profile, Profile):

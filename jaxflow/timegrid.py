@@ -172,8 +172,11 @@ def choose_scheme(scene, requested: str):
     validation.check_choice("scheme", requested, SCHEMES)
     inviscid = scene.rheology.inviscid
     if requested == "auto":
-        if inviscid:
+        if inviscid and scene.constant_source:
             return "analytic", "auto: inviscid scene, exact solution eqs. (15)-(17)"
+        if inviscid:
+            return "analytic", ("auto: inviscid scene, exact solution for S(t, Z) (eqs. (15)-(17) "
+                                "as a reflected problem per height, jaxflow.analytic)")
         if isinstance(scene.rheology, ConstantViscosity):
             return "projection", "auto: constant viscosity, projection scheme eqs. (28)-(32)"
         return "projection", ("auto: mu(I) rheology, conservative projection scheme "

@@ -479,10 +479,10 @@ def test_disk_full_on_a_real_full_file_system(tmp_path):
 
 
 def test_extreme_thin_layer_is_one_line_not_a_zero_division(tmp_path):
-    # --h 1e-300: dZ^2 underflows to 0 and the CFL step of the planner (timegrid.plan) divides by
-    # it; caught in the command line until the planner refuses it
+    # --h 1e-300: dZ^2 underflowed to 0 and the CFL step of the planner (timegrid.plan) divided
+    # by it; the scene now refuses a thickness outside [1 nm, 1 km]
     code, lines = cli(["simulate", "--h", "1e-300", "--b0", "0", "--quiet"], tmp_path)
-    assert_one_error(code, lines, "beyond what jaxflow can compute")
+    assert_one_error(code, lines, "h = 1e-300 is out of range")
     assert os.listdir(tmp_path) == []
 
 

@@ -719,3 +719,34 @@ def test_checkpoint_loader_survives_garbage(checkpoint_bytes):
         path = pathlib.Path(tmp) / "c.npz"
         path.write_bytes(original)
         assert fit._load_checkpoint(path, template, names, stamp, 10)[2] == 2
+
+
+# ---- end and observation times (issue 15, defect 1) --------------------------------------------
+
+@fuzz_settings(300)
+@given(t_end=st.floats(1e-3, 3.0), fractions=st.lists(st.floats(0.0, 1.0), max_size=4),
+       nz=st.sampled_from([20, 50, 200]), scheme=st.sampled_from(["projection", "analytic"]),
+       every=st.sampled_from([1, 7, 64]))
+def test_every_end_and_observation_time_in_range_is_planned(t_end, fractions, nz, scheme, every):
+    # A plan must accept every time in [0, t_end], t_end itself included, as a profile or a
+    # sample time, and reach it: n_steps dt >= t_end. Before, n_steps * dt could round below
+    # t_end and the end time was refused as out of range (81 of 1516 end times at nz = 200).
+    times = (0.0, *(f * t_end for f in fractions), t_end)
+    scene = jaxflow.Scene.from_degrees(
+        22.0, 26.0, rheology=jaxflow.Inviscid() if scheme == "analytic"
+        else jaxflow.ConstantViscosity(5e-5))
+    plan = timegrid.plan(scene, nz=nz, t_end=t_end, snapshots=times, samples=times,
+                         record_every=every)
+    assert plan.scheme == scheme
+    assert plan.n_steps * plan.dt >= t_end * (1.0 - 1e-15)
+    assert plan.snapshot_times[-1] == t_end and plan.sample_times[-1] == t_end
+
+
+def test_the_reported_end_times_are_simulated():
+    # The reproducers of the issue: end times that were refused at nz = 200 on the default scene,
+    # with a profile at the end; the profile at t_end is the run's last state.
+    scene = jaxflow.Scene.from_degrees(22.0, 26.0)
+    for t_end in (0.11, 0.23, 0.46, 0.85, 0.92, 0.93):
+        sol = jaxflow.simulate(scene, nz=200, t_end=t_end, snapshots=(0.0, t_end))
+        assert float(sol.snapshot_times[-1]) == t_end
+        assert np.all(np.isfinite(np.asarray(sol.U)))

@@ -24,7 +24,7 @@ def test_source_term_eq14_at_the_paper_values():
 
 
 @pytest.mark.parametrize("kwargs, fragment", [
-    (dict(h=-1.0), "h = -1 is out of range; valid range (0, inf) m"),
+    (dict(h=-1.0), "h = -1 is out of range; valid range [1e-09, 1000] m"),
     (dict(h=0.0), "h = 0 is out of range"),
     (dict(b0=0.02), "b0 = 0.02 is out of range; valid range [0, 0.02) m"),
     (dict(b0=-0.001), "b0 = -0.001 is out of range"),

@@ -231,3 +231,81 @@ def test_a_plan_too_short_for_a_larger_viscosity_is_refused():
     adaptive = jf.plan(small, nz=60, adaptive=True)  # too few steps for nu = 2e-4: stretched
     with pytest.raises(ValueError, match=r"courant = .* valid range \(0, 1\]"):
         jf.simulate(small.replace(rheology=jf.ConstantViscosity(2e-4)), plan=adaptive)
+
+
+def test_small_viscosity_converges_to_the_exact_solution_with_a_front():
+    # The projection scheme with a front (S < 0 for 0.08 s: full erosion, then redeposition)
+    # against the exact inviscid solution of analytic.py (the reflected problem per height), as
+    # nu falls from 1e-5 to 1e-7 m^2/s at nz = 400. Away from the bed (Z > 8 mm, clear of the
+    # no-slip layer the inviscid solution does not have), U differs by boundary layers that
+    # spread as sqrt(nu t): the fitted order in nu of the largest difference of U at 0.1, 0.4 and
+    # 0.8 s must be >= 0.4 (measured 0.55), and b after the redeposition (0.3-1.2 s) must
+    # converge with order >= 0.6 in nu (measured 0.84) to within 1e-4 m (two cells) at 1e-7.
+    from jaxflow.convergence import fitted_order as order_of
+
+    inviscid = front_scene().replace(rheology=jf.Inviscid())
+    times = (0.1, 0.4, 0.8)
+    exact = jf.simulate(inviscid, nz=400, snapshots=times, t_end=1.2)
+    assert exact.scheme == "analytic"
+    nus, err_U, err_b = (1e-5, 1e-6, 1e-7), [], []
+    for nu in nus:
+        sol = jf.simulate(inviscid.replace(rheology=jf.ConstantViscosity(nu)), nz=400,
+                          snapshots=times, t_end=1.2)
+        away = np.asarray(sol.Z) > 0.008
+        err_U.append(float(np.max(np.abs(np.asarray(sol.U)[:, away]
+                                         - np.asarray(exact.U)[:, away]))))
+        t, b = np.asarray(sol.t), np.asarray(sol.b)
+        late = (t > 0.3) & (t < 1.2)
+        err_b.append(float(np.max(np.abs(b[late] - np.interp(t[late], np.asarray(exact.t),
+                                                                np.asarray(exact.b))))))
+    # fitted_order(sizes, errors) fits errors ~ size^-p: pass 1/nu as the size
+    assert order_of([1.0 / nu for nu in nus], err_U) >= 0.4, err_U
+    assert order_of([1.0 / nu for nu in nus], err_b) >= 0.6, err_b
+    assert err_b[-1] <= 1e-4
+
+
+# -- campaigns with source parameters ------------------------------------------------------------
+def front_dataset(folder, amplitude=0.05, nu=3e-5):
+    """A SYNTHETIC data set written for this test: b(t) at 22 deg from a run with a front
+    (no noise), sigma 1e-4 m."""
+    truth = front_scene(nu=nu, amplitude=amplitude, decay=0.2)
+    times = tuple(np.round(np.linspace(0.02, 0.7, 18), 4))
+    sol = jf.simulate(truth, nz=80, samples=times, t_end=0.75)
+    rows = "\n".join(f"{t:.4f},{float(b):.9f}" for t, b in zip(times, np.asarray(sol.sample_b),
+                                                               strict=True))
+    (folder / "b22.csv").write_text("# SYNTHETIC, written by tests/test_sources.py\nt,b\n" + rows)
+    (folder / "manifest.toml").write_text(
+        '[dataset]\nname = "front twin"\nsource = "SYNTHETIC: tests/test_sources.py, projection '
+        f'nz = 80, nu = {nu:g}, front_amplitude = {amplitude:g}, front_decay = 0.2, no noise"\n'
+        'synthetic = true\n[[interface]]\ntheta_deg = 22.0\nfile = "b22.csv"\nsigma = 1e-4\n')
+    return folder
+
+
+def test_a_campaign_fits_a_front_amplitude(tmp_path):
+    # front_amplitude free with nu, front_decay fixed: the campaign loads (the parameters come
+    # from the source family's metadata), the fit's gradient (forward-mode rows) matches central
+    # differences (relative step 1e-8, rtol 1e-4, as in helpers), and a short fit on noiseless
+    # data made on a finer grid (nz = 80 against 40) recovers both within 5% (the grid bias).
+    from jaxflow.calibrate import Misfit, calibrate, load_campaign
+
+    (tmp_path / "data").mkdir()
+    data = front_dataset(tmp_path / "data")
+    (data.parent / "c.toml").write_text(
+        '[campaign]\ndataset = "data"\nrheology = "constant"\nnz = 40\n'
+        '[parameters]\nnu = { initial = 2e-5, bounds = [1e-5, 1e-4] }\n'
+        'front_amplitude = { initial = 0.03, bounds = [0.0, 0.08] }\n'
+        '[fixed]\nfront_decay = 0.2\n[optimizer]\nsteps = 30\n')
+    campaign = load_campaign(data.parent / "c.toml")
+    m = Misfit(campaign)
+    assert m.names == ("nu", "front_amplitude")
+    p0 = jnp.asarray(m.initial())
+    r, J = m.jacobian_physical(p0)
+    g = 2.0 * np.asarray(J).T @ np.asarray(r)
+    f = jax.jit(m.value_physical)
+    for i in range(2):
+        e = 1e-8 * abs(float(p0[i]))
+        fd = (float(f(p0.at[i].add(e))) - float(f(p0.at[i].add(-e)))) / (2 * e)
+        assert g[i] == pytest.approx(fd, rel=1e-4)
+    record = calibrate(campaign, log=lambda msg: None)
+    assert record["parameters"]["nu"] == pytest.approx(3e-5, rel=0.05)
+    assert record["parameters"]["front_amplitude"] == pytest.approx(0.05, rel=0.05)
