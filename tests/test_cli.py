@@ -59,7 +59,7 @@ def test_a_run_that_does_not_stop_reports_null(tmp_path):
 
 @pytest.mark.parametrize("args, fragment", [
     (["--nu", "-1e-5"], "nu = -1e-05 is out of range; valid range [0, inf) m^2/s"),
-    (["--h", "0"], "h = 0 is out of range; valid range (0, inf) m"),
+    (["--h", "0"], "h = 0 is out of range; valid range [1e-09, 1000] m"),
     (["--b0", "0.02"], "b0 = 0.02 is out of range; valid range [0, 0.02) m"),
     (["--nz", "3"], "nz = 3 is out of range"),
     (["--theta", "nan"], "theta = nan is not finite"),
@@ -97,7 +97,7 @@ def test_console_script_exit_code_and_single_line(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert proc.stderr.strip() == ("jaxflow simulate: error: h = -1 is out of range; "
-                                   "valid range (0, inf) m")
+                                   "valid range [1e-09, 1000] m")
 
 
 def test_figures_command_writes_pngs_and_json_atomically(tmp_path, monkeypatch):
