@@ -124,7 +124,7 @@ class Plan:
     "eq31" (see :mod:`jaxflow.observables`; "tracked" for the moving-interface scheme);
     stepping: "explicit" (eq. 29 under eq. 30) or "implicit" (backward Euler and an exact obstacle
     solve, any courant) for the projection scheme; block: steps per block of the projection
-    driver, a multiple of record_every that divides n_steps (see
+    driver, dividing n_steps (a multiple of record_every unless track_lowest; see
     :mod:`jaxflow.schemes.projection`); stop_early: skip the blocks after the stop (the outputs
     are the same either way; False only measures what the skip saves); sample_times: times [s]
     at which b alone is wanted (``Solution.sample_b``; the projection scheme reconstructs it only
@@ -139,6 +139,11 @@ class Plan:
     ``n_steps`` are then those of the scene the plan was made for, n_steps the most steps any
     evaluation may take, and each run costs what its own viscosity needs: the calibration's
     plans, made at the corner of the parameter box).
+
+    track_lowest: the projection scheme reconstructs b at every step to find the lowest
+    interface (t_c, b_min), whatever ``record_every`` (which then only thins the output); False
+    (the calibration's plans, which do not observe it) reconstructs b only where it is recorded
+    or observed, and t_c, b_min come from the records.
 
     The run always reaches t_end (n_steps dt >= t_end, and every time up to t_end may be asked
     for).
@@ -161,6 +166,7 @@ class Plan:
     sample_times: tuple = ()
     adjoint: str = "reverse"
     adaptive: bool = False
+    track_lowest: bool = True
 
     @property
     def n_records(self) -> int:
@@ -222,7 +228,7 @@ def block_size(nz, record_every):
 
 def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapshots=None,
          courant=None, record_every=None, dtype=None, interface="continuous", dt_max=DT0,
-         stepping=None, samples=(), adaptive=False) -> Plan:
+         stepping=None, samples=(), adaptive=False, track_lowest=True) -> Plan:
     """Fix the scheme, grid and time steps for a concrete, validated scene.
 
     preset: "fast", "default" or "fine" (:data:`PRESETS`): values of nz, courant, stepping, dtype
@@ -305,7 +311,8 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
                     record_every=record_every, snapshot_times=snapshots, dtype=dtype,
                     courant=0.0, interface=interface, t_end=t_end, stepping=stepping,
                     block=block, sample_times=samples)
-    block = block_size(nz, record_every)
+    # b at every step (track_lowest): the records are a thinning of it, any block size will do
+    block = block_size(nz, 1 if track_lowest else record_every)
     nu_max = float(scene.rheology.viscosity_bound(scene))
     dz = float(scene.h) / nz
     if adaptive:
@@ -333,4 +340,5 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
         scheme=chosen, reason=reason, nz=nz, n_steps=n_steps, dt=dt, record_every=record_every,
         snapshot_times=snapshots, dtype=dtype, courant=courant, interface=interface,
         t_end=t_end, stepping=stepping, block=block, sample_times=samples, adaptive=adaptive,
+        track_lowest=track_lowest,
     )

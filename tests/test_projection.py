@@ -232,3 +232,52 @@ def test_unresolved_parabola_still_tracks_the_interface():
     exact = np.asarray(jf.analytic.interface(scene.replace(rheology=jf.Inviscid()), sol.t))
     early = np.asarray(sol.t) < 0.9 * float(sol.t_stop)
     assert np.abs(np.asarray(sol.b) - exact)[early].max() < 2 * scene.h / 200
+
+
+def test_lowest_interface_does_not_depend_on_the_recording_cadence():
+    # Issue 15, defect 6: b_min and t_c were taken from the records, so --record-every 1000 gave
+    # a minimum below the true one (the parabola through three coarse records) and 20000 gave b0
+    # at t = 0 (and ran 60,000 steps, blocks being a multiple of the cadence). b is now
+    # reconstructed at every step for the lowest interface, the records only thin the output:
+    # the same b_min and t_c to round-off (1e-15 m, 1e-15 s), the same number of steps, and the
+    # records equal to b of every step at their steps.
+    scene = jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(5e-5))
+    ref = jf.simulate(scene, nz=200)
+    for every in (7, 1000, 20000):
+        sol = jf.simulate(scene, nz=200, record_every=every)
+        assert sol.plan.n_steps == ref.plan.n_steps
+        assert float(sol.b_min) == pytest.approx(float(ref.b_min), abs=1e-15)
+        assert float(sol.t_c) == pytest.approx(float(ref.t_c), abs=1e-15)
+        np.testing.assert_allclose(np.asarray(sol.b), np.asarray(ref.b)[::every], rtol=0,
+                                   atol=1e-15)
+        np.testing.assert_allclose(np.asarray(sol.t), np.asarray(ref.t)[::every], rtol=1e-15)
+
+
+def test_memory_of_many_interface_samples_does_not_scale_with_the_grid():
+    # Issue 15, defect 9: every observation time of b was a stored profile, (observations x nz)
+    # memory (8.9 GB for a 10^6-row file at nz = 200). b alone at a sample time is now
+    # reconstructed inside the block that holds it: XLA's temporary buffers for 2e4 sample times
+    # at nz = 200 must stay under the 32 MB that 2e4 stored profile pairs would take (measured
+    # about 3 MB), and the samples must equal b interpolated from every step (1e-15 m).
+    from jaxflow.schemes import projection
+
+    scene = jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(5e-5))
+    times = tuple(np.linspace(0.0, 0.7, 20_000))
+    plan = jf.plan(scene, nz=200, t_end=0.75, snapshots=(), samples=times, record_every=64,
+                   track_lowest=False)
+    compiled = projection.solve.lower(scene, plan).compile()
+    assert compiled.memory_analysis().temp_size_in_bytes < 2 * 20_000 * 200 * 8 / 2
+    sol = jf.simulate(scene, plan=plan)
+    every = jf.simulate(scene, nz=200, t_end=0.75, snapshots=())
+    expected = np.interp(times, np.asarray(every.t), np.asarray(every.b))
+    np.testing.assert_allclose(np.asarray(sol.sample_b), expected, rtol=0, atol=1e-15)
+
+
+def test_a_data_file_too_large_is_refused_before_it_is_read(tmp_path):
+    from jaxflow.calibrate.tomlcheck import MAX_BYTES, read_text
+
+    big = tmp_path / "b.csv"
+    with open(big, "wb") as f:  # sparse: no disk space is used
+        f.truncate(MAX_BYTES + 1)
+    with pytest.raises(ValueError, match="more than a data file may hold"):
+        read_text(big)

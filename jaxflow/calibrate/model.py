@@ -134,7 +134,7 @@ class Misfit:
         plan = timegrid.plan(planning, nz=c.nz, t_end=t_end, snapshots=tuple(snap_times),
                              samples=tuple(sample_times), courant=c.courant,
                              record_every=every, stepping=c.stepping,
-                             adaptive=self.adaptive)
+                             adaptive=self.adaptive, track_lowest=False)
         plan = dataclasses.replace(plan, adjoint=self.adjoint)
         if not self.economical:  # the same steps, continued to the stopping bound, all recorded
             bound = timegrid.stopping_bound(planning)

@@ -27,12 +27,22 @@ def show_path(path):
     return text if text.isprintable() else repr(text)
 
 
+MAX_BYTES = 64 * 2**20  # a data file or campaign larger than this is refused before it is read
+
+
 def read_text(path):
-    """The text of ``path`` (UTF-8, optional byte-order mark); ValueError naming the file."""
+    """The text of ``path`` (UTF-8, optional byte-order mark); ValueError naming the file.
+
+    A file larger than MAX_BYTES (a digitised curve is kilobytes; 10^6 rows are about 25 MB) is
+    refused from its size alone, before anything is read."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise ValueError(f"{show_path(path)}: file not found")
     try:
+        size = path.stat().st_size
+        if size > MAX_BYTES:
+            raise ValueError(f"{show_path(path)}: {size / 2**20:.0f} MiB is more than a data "
+                             f"file may hold ({MAX_BYTES // 2**20} MiB): thin or split it")
         raw = path.read_bytes()
     except OSError as err:
         raise ValueError(f"{show_path(path)}: cannot read: {err.strerror}") from None

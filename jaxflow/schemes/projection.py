@@ -275,6 +275,7 @@ def _run(scene, tangents, plan):
     dscene = None if tangents is None else cast(tangents)
     nz, every, K = plan.nz, plan.record_every, plan.block
     n_blocks = plan.n_steps // K
+    per_block = K if plan.track_lowest else K // every  # b values a block hands out
     interface = BATCHED_INTERFACES[plan.interface]
     step = implicit_step if plan.stepping == "implicit" else explicit_step
 
@@ -331,12 +332,16 @@ def _run(scene, tangents, plan):
         U = jnp.maximum(V, 0.0)
         times = (i * K + jnp.arange(1, K + 1, dtype=dtype)) * dt
         C0, flowing = curvature(scene, aux, b_prev, times)
-        rec = slice(every - 1, None, every)
-        b_rec = locate(U[rec], C0[rec], flowing[rec], scene)
-        b_all = jax.lax.cond(holds, lambda U: locate(U, C0, flowing, scene),
-                             lambda U: jnp.zeros(K, dtype), U)
-        return ((jnp.maximum(jnp.max(V[-1]), 0.0), t_stop, b_rec[-1]),
-                (b_rec, U[pos_p], b_all[pos_b]))
+        if plan.track_lowest:  # b at every step: the lowest interface whatever the cadence
+            b_all = locate(U, C0, flowing, scene)
+            b_out = b_all
+        else:
+            rec = slice(every - 1, None, every)
+            b_out = locate(U[rec], C0[rec], flowing[rec], scene)
+            b_all = jax.lax.cond(holds, lambda U: locate(U, C0, flowing, scene),
+                                 lambda U: jnp.zeros(K, dtype), U)
+        return ((jnp.maximum(jnp.max(V[-1]), 0.0), t_stop, b_out[-1]),
+                (b_out, U[pos_p], b_all[pos_b]))
 
     def observe_end(state, U_end, scene, aux, i):
         """:func:`observe` for a block without a stop or an observation inside it: b at its end."""
@@ -374,7 +379,7 @@ def _run(scene, tangents, plan):
         """One block of K steps: the observables of every step are formed only where needed (b
         recorded within the block, an observation time, the stop). Otherwise the steps keep only
         the last profile; a block where the layer turns out to have stopped is run again in full."""
-        if every < K:
+        if every < K or plan.track_lowest:
             return full_block(core, pos_p, pos_b, holds)
         X, state, _, i = core
         X_end = jax.lax.cond(holds, lambda X: X, lambda X: jax.lax.scan(
@@ -390,11 +395,11 @@ def _run(scene, tangents, plan):
         end this evaluation needs: nothing computed, b held."""
         X, state, dstate, i = core
         b, db = held(state, dstate)
-        out = (jnp.full(K // every, b, dtype), jnp.zeros((need_p.shape[0], nz), dtype),
+        out = (jnp.full(per_block, b, dtype), jnp.zeros((need_p.shape[0], nz), dtype),
                jnp.full(need_b.shape[0], b, dtype))
         P = X.shape[0] - 1
         dout = None if tangents is None else (
-            jnp.broadcast_to(db[:, None], (P, K // every)),
+            jnp.broadcast_to(db[:, None], (P, per_block)),
             jnp.zeros((P, *out[1].shape), dtype),
             jnp.broadcast_to(db[:, None], (P, need_b.shape[0])))
         return (X, state, dstate, i + 1), (out, dout)
@@ -456,14 +461,18 @@ def _run(scene, tangents, plan):
                                                                      length=n_blocks)
     else:
         (state, dstate, bufs, dbufs), (b, db) = _while_blocks(block, done, held, carry,
-                                                              n_blocks, K // every, dtype)
+                                                              n_blocks, per_block, dtype)
 
     def finish(t_stop, bufs, b, scene, aux):
         rows, samples = bufs
         dt = aux.dt
-        t = jnp.arange(plan.n_records + 1, dtype=dtype) * (dt * every)
         b = jnp.concatenate([scene.b0[None], b.reshape(-1)])  # the initial interface is exact
-        t_c, b_min = lowest_interface(t, b)
+        if plan.track_lowest:  # b of every step: the lowest of them, then the records
+            t_c, b_min = lowest_interface(jnp.arange(b.shape[0], dtype=dtype) * dt, b)
+            b = b[::every]
+        t = jnp.arange(plan.n_records + 1, dtype=dtype) * (dt * every)
+        if not plan.track_lowest:
+            t_c, b_min = lowest_interface(t, b)
         w_p = jnp.clip(profile_times / dt - lo_p, 0.0, 1.0)
         w_b = jnp.clip(sample_times / dt - lo_b, 0.0, 1.0)
         n_p, n_b = lo_p.shape[0], lo_b.shape[0]
