@@ -260,6 +260,11 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
     validation.check_int("nz", nz, 4, 1_000_000)
     validation.check_int("record_every", record_every, 1)
     validation.check_choice("dtype", dtype, DTYPES)
+    u_top = float(scene.surface_velocity)
+    if abs(u_top) > float(np.finfo(dtype).max):
+        raise ValueError(f"the {scene.profile.name} initial profile overflows {dtype}: U0(h) = "
+                         f"{u_top:.3g} m/s for h = {float(scene.h):g} m; use dtype float64, or "
+                         "reduce h or the profile's coefficients")
     validation.check_choice("interface", interface, INTERFACE_CHOICES)
     validation.check_choice("stepping", stepping, STEPPINGS)
     if stepping == "implicit" and chosen != "projection":

@@ -579,3 +579,12 @@ def test_float32_is_worth_refining_to_nz_2000():
     print(f"nz = 2000: float32 t_stop error {err32:.2e} s, nz = 200 discretisation "
           f"{err_coarse:.2e} s")
     assert err32 <= err_coarse
+
+
+def test_a_profile_that_overflows_float32_is_refused():
+    # Issue 15, defect 10: the exponential profile at h = 1 m has U0(h) = 2.9e55 m/s, finite in
+    # float64 (where the scene is checked) but not in float32, where the run produced NaN.
+    scene = jf.Scene.from_degrees(22.0, 26.0, h=1.0, b0=0.25, profile=jf.ExponentialProfile())
+    with pytest.raises(ValueError, match="overflows float32: U0"):
+        jf.plan(scene, dtype="float32")
+    assert jf.plan(scene, dtype="float64", nz=20).dtype == "float64"

@@ -86,7 +86,7 @@ from jaxflow.observables import (
     resolved_curvature,
 )
 from jaxflow.solution import Solution
-from jaxflow.timegrid import blocks_needed, time_step
+from jaxflow.timegrid import BLOCK_CELLS, blocks_needed, time_step
 
 class Aux(NamedTuple):
     """What a step needs besides U, prepared once per run from the scene (and differentiated
@@ -290,13 +290,29 @@ def _run(scene, tangents, plan):
     sample_times = jnp.asarray(tuple(plan.snapshot_times) + tuple(plan.sample_times), dtype)
     need_p, lo_p = _needed_steps(profile_times, dt0, n_run * K)
     need_b, lo_b = _needed_steps(sample_times, dt0, n_run * K)
+    # b at the sample times: from their rows stored and reconstructed once at the end while the
+    # rows take no more memory than a block's profiles; else reconstructed in the blocks that
+    # hold them (memory O(samples), not O(samples x nz))
+    store_rows = not plan.track_lowest and need_b.shape[0] * nz <= BLOCK_CELLS
+
+    def no_samples(b):
+        """What a block without samples hands out (b = h after the stop either way)."""
+        R = need_b.shape[0]
+        return ((jnp.zeros((R, nz), dtype), jnp.ones(R, dtype)) if store_rows
+                else jnp.full(R, b, dtype))
+
+    def masked(mask, new, old):
+        """new where mask (along the leading axes of new), else old, leaf by leaf."""
+        return jax.tree_util.tree_map(lambda n, o: jnp.where(
+            jnp.reshape(mask, mask.shape + (1,) * (n.ndim - mask.ndim)), n, o), new, old)
 
     def source_min(scene, t):
         return scene.source.future_minimum(scene, t)
 
     def curvature(scene, aux, b_prev, times):
-        """(C0, S at the interface) of each row: C0 of eq. (32) from S at the interface recorded
-        at the end of the previous block (or at the bed, if S there is larger and positive)."""
+        """C0 of eq. (32) of each row, from S at the interface recorded at the end of the
+        previous block (or at the bed, if S there is larger and positive); 0 where S <= 0 at the
+        bed: no static layer there (eq. 11)."""
         h = scene.h
         S_b = scene.source_at(times, b_prev)
         S_i = jnp.where(S_b > 0.0, S_b, scene.source_at(times, 0.0))
@@ -304,10 +320,11 @@ def _run(scene, tangents, plan):
         shear0 = scene.profile.interface_shear(scene.b0, h)
         C0 = scene.rheology.interface_curvature(scene, jnp.maximum(h - b_prev, aux.dz),
                                                 jnp.where(flowing, S_i, 1.0))
-        return resolved_curvature(C0, shear0, aux.dz), flowing
+        return jnp.where(flowing, resolved_curvature(C0, shear0, aux.dz), 0.0)
 
-    def locate(U, C0, flowing, scene):
-        """b of each row of U; b = 0 where S <= 0 at the bed (no static layer, eq. 11)."""
+    def locate(U, C0, scene):
+        """b of each row of U with its C0; b = 0 where C0 = 0 (no static layer)."""
+        flowing = C0 > 0.0
         return jnp.where(flowing, interface(U, scene.h, jnp.where(flowing, C0, 1.0)), 0.0)
 
     def body(i, scene, aux):
@@ -331,27 +348,28 @@ def _run(scene, tangents, plan):
         t_stop = jnp.where(at_rest, jnp.where(jnp.any(stops), crossing, t_stop), jnp.inf)
         U = jnp.maximum(V, 0.0)
         times = (i * K + jnp.arange(1, K + 1, dtype=dtype)) * dt
-        C0, flowing = curvature(scene, aux, b_prev, times)
+        C0 = curvature(scene, aux, b_prev, times)
         if plan.track_lowest:  # b at every step: the lowest interface whatever the cadence
-            b_all = locate(U, C0, flowing, scene)
-            b_out = b_all
+            b_out = b_all = locate(U, C0, scene)
         else:
             rec = slice(every - 1, None, every)
-            b_out = locate(U[rec], C0[rec], flowing[rec], scene)
-            b_all = jax.lax.cond(holds, lambda U: locate(U, C0, flowing, scene),
-                                 lambda U: jnp.zeros(K, dtype), U)
-        return ((jnp.maximum(jnp.max(V[-1]), 0.0), t_stop, b_out[-1]),
-                (b_out, U[pos_p], b_all[pos_b]))
+            b_out = locate(U[rec], C0[rec], scene)
+            b_all = None if store_rows else jax.lax.cond(
+                holds, lambda U: locate(U, C0, scene), lambda U: jnp.zeros(K, dtype), U)
+        # samples: the rows and their C0 (reconstructed at the end), or b itself when storing
+        # the rows would take more memory than a block does
+        samples = (U[pos_b], C0[pos_b]) if store_rows else b_all[pos_b]
+        return ((jnp.maximum(jnp.max(V[-1]), 0.0), t_stop, b_out[-1]), (b_out, U[pos_p], samples))
 
     def observe_end(state, U_end, scene, aux, i):
         """:func:`observe` for a block without a stop or an observation inside it: b at its end."""
         m0, t_stop, b_prev = state
         t = ((i + 1) * K) * aux.dt
-        C0, flowing = curvature(scene, aux, b_prev, t[None])
-        b = locate(U_end[None], C0, flowing, scene)
+        C0 = curvature(scene, aux, b_prev, t[None])
+        b = locate(U_end[None], C0, scene)
         moving = jnp.max(U_end) > 0.0
         return ((jnp.max(U_end), jnp.where(moving, jnp.inf, t_stop), b[-1]),
-                (b, jnp.zeros((need_p.shape[0], nz), dtype), jnp.zeros(need_b.shape[0], dtype)))
+                (b, jnp.zeros((need_p.shape[0], nz), dtype), no_samples(b[-1])))
 
     def tangents_of(dstate, *extra):
         return None if tangents is None else (dstate, *extra, dscene, daux)
@@ -396,12 +414,13 @@ def _run(scene, tangents, plan):
         X, state, dstate, i = core
         b, db = held(state, dstate)
         out = (jnp.full(per_block, b, dtype), jnp.zeros((need_p.shape[0], nz), dtype),
-               jnp.full(need_b.shape[0], b, dtype))
+               no_samples(b))
         P = X.shape[0] - 1
         dout = None if tangents is None else (
             jnp.broadcast_to(db[:, None], (P, per_block)),
             jnp.zeros((P, *out[1].shape), dtype),
-            jnp.broadcast_to(db[:, None], (P, need_b.shape[0])))
+            jax.tree_util.tree_map(lambda x: jnp.zeros((P, *x.shape), dtype), out[2])
+            if store_rows else jnp.broadcast_to(db[:, None], (P, need_b.shape[0])))
         return (X, state, dstate, i + 1), (out, dout)
 
     def held(state, dstate):
@@ -433,10 +452,10 @@ def _run(scene, tangents, plan):
         b, rows, samples = out
 
         def write(bufs, dbufs):  # outside the conditionals, so that buffers update in place
-            bufs = (jnp.where(in_p[:, None], rows, bufs[0]), jnp.where(in_b, samples, bufs[1]))
+            bufs = (masked(in_p, rows, bufs[0]), masked(in_b, samples, bufs[1]))
             if dout is not None:
-                dbufs = (jnp.where(in_p[None, :, None], dout[1], dbufs[0]),
-                         jnp.where(in_b[None], dout[2], dbufs[1]))
+                dbufs = (masked(in_p[None], dout[1], dbufs[0]),
+                         masked(in_b[None], dout[2], dbufs[1]))
             return bufs, dbufs
         bufs, dbufs = jax.lax.cond(holds, write, lambda *b: b, bufs, dbufs)
         return (core, bufs, dbufs), (b, None if dout is None else dout[0])
@@ -447,7 +466,9 @@ def _run(scene, tangents, plan):
         # t = 0 (until S turns negative, if it does).
         at_rest = (jnp.max(U0) <= 0.0) & (scene.source_at(0.0, scene.h) > 0.0)
         rows = jnp.where((need_p == 0)[:, None], U0[None], 0.0)
-        samples = jnp.where(need_b == 0, scene.b0, scene.h)  # never written: after the stop
+        # rows never written are after the stop: U = 0 (b = h); U^0 is not needed (b0 is exact)
+        samples = (no_samples(scene.h) if store_rows
+                   else jnp.where(need_b == 0, scene.b0, scene.h))
         return U0, (jnp.max(U0), jnp.where(at_rest, 0.0, jnp.inf).astype(dtype), scene.b0), (
             rows, samples)
 
@@ -476,6 +497,8 @@ def _run(scene, tangents, plan):
         w_p = jnp.clip(profile_times / dt - lo_p, 0.0, 1.0)
         w_b = jnp.clip(sample_times / dt - lo_b, 0.0, 1.0)
         n_p, n_b = lo_p.shape[0], lo_b.shape[0]
+        if store_rows:  # the initial interface is exact
+            samples = jnp.where(need_b == 0, scene.b0, locate(*samples, scene))
         b_at = (1.0 - w_b) * samples[:n_b] + w_b * samples[n_b:]
         return Solution(
             t=t, b=b, t_stop=t_stop, t_c=t_c, b_min=b_min, Z=aux.Z,
