@@ -19,6 +19,7 @@ import tempfile
 import time
 
 from jaxflow._files import check_outputs, clean_stale, commit, staged, staging_prefix
+from jaxflow._provenance import provenance
 from jaxflow.sources import OPTIONAL_TERMS
 
 PROFILE_CHOICES = ("linear", "exponential", "bagnold")
@@ -87,6 +88,9 @@ def _times(text):
 def build_parser():
     parser = _Parser(prog="jaxflow", description="Static/flowing free-interface model "
                      "(Lusso, Bouchut, Ern, Mangeney 2017).")
+    from jaxflow import __version__
+
+    parser.add_argument("--version", action="version", version=f"jaxflow {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     s = sub.add_parser("simulate", help="forward simulation of one scene")
     s.add_argument("--theta", type=float, default=22.0, help="slope angle [deg] (22)")
@@ -157,20 +161,22 @@ def build_parser():
 
 
 def scene_from_args(args):
-    import jaxflow as jf
     from jaxflow import validation
+    from jaxflow.profiles import PROFILES
+    from jaxflow.rheology import RHEOLOGIES
+    from jaxflow.scene import Scene
 
     # theta, delta, h, b0 and nu are checked by jaxflow.plan (scene.validate); mu2 is checked here
     # in the degrees the user typed.
     if args.rheology == "mu-i":
         validation.check_range("mu2-deg", args.mu2_deg, args.delta, 90.0, low_open=True,
                                high_open=True, unit="deg (mu2 must exceed mu_s = tan delta)")
-    profile = {"linear": jf.LinearProfile, "exponential": jf.ExponentialProfile,
-               "bagnold": jf.BagnoldProfile}[args.profile]()
-    rheology = {"inviscid": jf.Inviscid, "constant": lambda: jf.ConstantViscosity(args.nu),
-                "mu-i": lambda: jf.MuI(mu2=math.tan(math.radians(args.mu2_deg)))}[args.rheology]()
-    return jf.Scene.from_degrees(args.theta, args.delta, h=args.h, b0=args.b0, profile=profile,
-                                 rheology=rheology, source=source_from_args(args))
+    cls = RHEOLOGIES[args.rheology]  # its parameters from the options of the same name
+    rheology = cls(**{p.field: float(p.to_field(getattr(args, p.name, p.default)))
+                      for p in cls.parameters})
+    return Scene.from_degrees(args.theta, args.delta, h=args.h, b0=args.b0,
+                              profile=PROFILES[args.profile](), rheology=rheology,
+                              source=source_from_args(args))
 
 
 def source_from_args(args):
@@ -196,27 +202,29 @@ def source_from_args(args):
 def run_simulate(args, log):
     import jax
 
-    import jaxflow as jf
+    from jaxflow import timegrid
     from jaxflow.plotting import plot_solution
+    from jaxflow.simulate import simulate
 
     check_outputs(_outputs(args, "json", "plot"))
     scene = scene_from_args(args)
-    plan = jf.plan(scene, scheme=args.scheme, preset=args.preset, nz=args.nz, t_end=args.t_end,
-                   snapshots=args.snapshots, courant=args.courant, record_every=args.record_every,
-                   dtype=args.dtype, interface=args.interface, dt_max=args.dt_max,
-                   stepping=args.stepping)
+    plan = timegrid.plan(scene, scheme=args.scheme, preset=args.preset, nz=args.nz,
+                         t_end=args.t_end, snapshots=args.snapshots, courant=args.courant,
+                         record_every=args.record_every, dtype=args.dtype,
+                         interface=args.interface, dt_max=args.dt_max, stepping=args.stepping)
     steps = (f"steps of at most {plan.dt:.3g} s" if plan.scheme == "moving-interface"
              else f"{plan.n_steps} steps of {plan.dt:.3g} s")
     log(f"jaxflow: {plan.reason}; nz = {plan.nz}, {steps} to t = {plan.t_end:.4g} s")
     start = time.perf_counter()
-    sol = jax.block_until_ready(jf.simulate(scene, plan=plan))
+    sol = jax.block_until_ready(simulate(scene, plan=plan))
     wall = time.perf_counter() - start
     t_stop = float(sol.t_stop)
     log(f"jaxflow: done in {wall:.3g} s (including compilation); t_stop = "
         + (f"{t_stop:.4g} s" if math.isfinite(t_stop) else "not stopped") +
         f", b_min = {float(sol.b_min):.4g} m at t_c = {float(sol.t_c):.4g} s")
     record = {"scheme": sol.scheme, "scene": scene.to_dict(), **sol.to_dict(),
-              "source": scene.source.describe(), "wall_time_s": wall}
+              "source": scene.source.describe(), "wall_time_s": wall,
+              "provenance": provenance([args.source_file])}
     record["units"] = {"t": "s", "b": "m", "Z": "m", "U": "m/s", "t_stop": "s", "t_c": "s",
                        "b_min": "m", "angles": "deg", "nu": "m^2/s", "wall_time_s": "s"}
     pending = []
@@ -313,7 +321,8 @@ def run_figures(args, log):
         for record in results.values():
             record["png"] = os.path.join(out, os.path.basename(record["png"]))
         _dump_json({"source": "jaxflow figures: model curves recomputed; experimental values "
-                    "are Table 1 stopping times only", **results},
+                    "are Table 1 stopping times only", **results,
+                    "provenance": provenance()},
                    os.path.join(stage, "figures.json"))
         os.makedirs(out, exist_ok=True)
         for name in os.listdir(stage):
@@ -335,6 +344,7 @@ def run_bench(args, log):
 
     check_outputs(_outputs(args, "json"))
     record = bench.run(quick=args.quick, log=log)
+    record["provenance"] = provenance()
     f, g = record["forward"], record["gradient"]
     c = (f"C {f['c_ms']:.1f} ms, JAX/C = {f['ratio_vs_c']:.2f}" if f["c_ms"] is not None
          else f"C: {f['c_compiler']}")
@@ -349,9 +359,38 @@ def run_bench(args, log):
     return 0
 
 
+CACHE_ENV = "JAXFLOW_CACHE_DIR"  # a folder for compiled programs, or "off"
+
+
+def compilation_cache():
+    """Keep compiled programs between runs (JAX's persistent compilation cache), so that a second
+    run of the same command compiles nothing: in $JAXFLOW_CACHE_DIR, else in the user's cache
+    folder ($XDG_CACHE_HOME or ~/.cache, then jaxflow/xla); JAXFLOW_CACHE_DIR=off disables it. A
+    cache folder JAX was already given (JAX_COMPILATION_CACHE_DIR) is left as it is."""
+    import jax
+
+    folder = os.environ.get(CACHE_ENV)
+    if folder is None and os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return None
+    if folder == "off":
+        return None
+    if folder is None:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"),
+                                                                 ".cache")
+        folder = os.path.join(base, "jaxflow", "xla")
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError:
+        return None  # an unusable cache folder only costs compilation time
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+    return folder
+
+
 def main(argv=None):
     args = build_parser().parse_args(argv)
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
+    compilation_cache()
     try:
         if args.command == "figures":
             return run_figures(args, log)

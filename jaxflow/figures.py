@@ -13,12 +13,15 @@ import pathlib
 
 import numpy as np
 
-import jaxflow as jf
-from jaxflow import paper
+from jaxflow import analytic, paper
+from jaxflow.profiles import BagnoldProfile, ExponentialProfile, LinearProfile
+from jaxflow.rheology import ConstantViscosity, Inviscid, MuI
+from jaxflow.scene import Scene
+from jaxflow.simulate import simulate
 
 SLOPES = (19.0, 22.0, 24.0)
-PROFILES = {"linear": jf.LinearProfile(), "exponential": jf.ExponentialProfile(),
-            "bagnold": jf.BagnoldProfile()}
+PROFILES = {"linear": LinearProfile(), "exponential": ExponentialProfile(),
+            "bagnold": BagnoldProfile()}
 NO_CURVES = "measured b(t), U(Z) of Figs. 2-3 not in this repository"
 
 
@@ -33,8 +36,8 @@ def _plt():
 
 def _scene(theta, profile="linear", nu=None, rheology=None):
     if rheology is None:
-        rheology = jf.Inviscid() if nu is None else jf.ConstantViscosity(nu)
-    return jf.Scene.from_degrees(theta, 26.0, profile=PROFILES[profile], rheology=rheology)
+        rheology = Inviscid() if nu is None else ConstantViscosity(nu)
+    return Scene.from_degrees(theta, 26.0, profile=PROFILES[profile], rheology=rheology)
 
 
 def _curve(sol, stride=None):
@@ -71,7 +74,7 @@ def _b_panels(out, name, panels, nz):
     data = {}
     for ax, (title, scene_of, key) in zip(axes, panels, strict=True):
         for k, theta in enumerate(SLOPES):
-            sol = jf.simulate(scene_of(theta), nz=nz)
+            sol = simulate(scene_of(theta), nz=nz)
             data[f"{key}/{theta:g}"] = _curve(sol)
             ax.plot(sol.t, sol.b, color=f"C{k}", label=f"θ = {theta:g}°")
         _experimental_stops(ax)
@@ -117,7 +120,7 @@ def figure_11(out, nz=200):
     data = {}
     panels = [(nu, theta) for nu in (5e-5, 1e-4) for theta in (19.0, 24.0)]
     for ax, (nu, theta) in zip(axes, panels, strict=True):
-        sol = jf.simulate(_scene(theta, nu=nu), nz=nz, snapshots=SNAPSHOTS[theta])
+        sol = simulate(_scene(theta, nu=nu), nz=nz, snapshots=SNAPSHOTS[theta])
         data[f"{nu:g}/{theta:g}"] = _profiles_panel(
             ax, sol, f"Fig. 11: ν = {nu:g} m²/s, θ = {theta:g}°")
     axes[0].set_ylabel("Z [m]")
@@ -133,14 +136,14 @@ def figure_12(out, nz=200):
     fig, axes = plt.subplots(1, 4, figsize=(15, 3.8), constrained_layout=True)
     data = {}
     for i, name in enumerate(("exponential", "bagnold")):
-        sol = jf.simulate(_scene(24.0, name, 5e-5), nz=nz, snapshots=SNAPSHOTS[24.0])
+        sol = simulate(_scene(24.0, name, 5e-5), nz=nz, snapshots=SNAPSHOTS[24.0])
         data[f"{name}/profiles"] = _profiles_panel(axes[2 * i], sol,
                                                    f"Fig. 12: {name}, θ = 24°")
         axes[2 * i].set_ylabel("Z [m]")
         axes[2 * i].legend(fontsize=7)
         ax = axes[2 * i + 1]
         for k, theta in enumerate(SLOPES):
-            s = jf.simulate(_scene(theta, name, 5e-5), nz=nz)
+            s = simulate(_scene(theta, name, 5e-5), nz=nz)
             data[f"{name}/{theta:g}"] = _curve(s)
             ax.plot(s.t, s.b, color=f"C{k}", label=f"θ = {theta:g}°")
         _experimental_stops(ax)
@@ -159,8 +162,8 @@ def figure_13(out, nz=100, nus=None):
     fig, ax = plt.subplots(figsize=(5.5, 4), constrained_layout=True)
     data = {"nu": nus.tolist()}
     for k, theta in enumerate(SLOPES):
-        t0 = float(jf.analytic.stopping_time(_scene(theta)))
-        stops = np.array([float(jf.simulate(_scene(theta, nu=float(nu)), nz=nz).t_stop)
+        t0 = float(analytic.stopping_time(_scene(theta)))
+        stops = np.array([float(simulate(_scene(theta, nu=float(nu)), nz=nz).t_stop)
                           for nu in nus])
         fit = nus >= 1e-5
         p = float(np.polyfit(np.log(nus[fit]), np.log(t0 - stops[fit]), 1)[0])
@@ -180,8 +183,8 @@ def table_1(out, nz=200):
     plt = _plt()
     rows = []
     for theta in SLOPES:
-        inviscid = float(jf.analytic.stopping_time(_scene(theta)))
-        viscous = float(jf.simulate(_scene(theta, nu=5e-5), nz=nz).t_stop)
+        inviscid = float(analytic.stopping_time(_scene(theta)))
+        viscous = float(simulate(_scene(theta, nu=5e-5), nz=nz).t_stop)
         rows.append({"theta_deg": theta, "inviscid_model": inviscid,
                      "inviscid_paper": paper.TABLE1_INVISCID_T_STOP[theta],
                      "experiment": paper.TABLE1_EXPERIMENT_T_STOP[theta],
@@ -203,7 +206,7 @@ def figure_14(out, nz=200):
     fig, ax = plt.subplots(figsize=(5.5, 4), constrained_layout=True)
     data = {}
     for k, theta in enumerate(SLOPES):
-        sol = jf.simulate(_scene(theta, rheology=jf.MuI()), nz=nz)
+        sol = simulate(_scene(theta, rheology=MuI()), nz=nz)
         data[f"{theta:g}"] = _curve(sol)
         ax.plot(sol.t, sol.b, color=f"C{k}", label=f"θ = {theta:g}°")
     _experimental_stops(ax)
@@ -220,7 +223,7 @@ def figure_15(out, nz=200):
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.8), sharey=True, constrained_layout=True)
     data = {}
     for ax, theta in zip(axes, (19.0, 24.0), strict=True):
-        sol = jf.simulate(_scene(theta, rheology=jf.MuI()), nz=nz, snapshots=SNAPSHOTS[theta])
+        sol = simulate(_scene(theta, rheology=MuI()), nz=nz, snapshots=SNAPSHOTS[theta])
         data[f"{theta:g}"] = _profiles_panel(ax, sol, f"Fig. 15: μ(I), θ = {theta:g}°")
         ax.legend(fontsize=7)
     axes[0].set_ylabel("Z [m]")
@@ -233,10 +236,10 @@ def figure_16(out, nz=200):
     plt = _plt()
     fig, (ax_b, ax_u) = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
     data = {}
-    cases = (("inviscid", jf.Inviscid()), ("constant ν = 5e-5", jf.ConstantViscosity(5e-5)),
-             ("μ(I)", jf.MuI()))
+    cases = (("inviscid", Inviscid()), ("constant ν = 5e-5", ConstantViscosity(5e-5)),
+             ("μ(I)", MuI()))
     for k, (label, rheology) in enumerate(cases):
-        sol = jf.simulate(_scene(22.0, rheology=rheology), nz=nz, snapshots=(0.5,))
+        sol = simulate(_scene(22.0, rheology=rheology), nz=nz, snapshots=(0.5,))
         data[label] = {**_curve(sol), "Z": np.asarray(sol.Z).tolist(),
                        "U_0.5": np.asarray(sol.U[0]).tolist()}
         ax_b.plot(sol.t, sol.b, color=f"C{k}", label=label)

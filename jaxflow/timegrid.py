@@ -21,11 +21,10 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxflow import analytic, validation
+from jaxflow import validation
 from jaxflow.rheology import ConstantViscosity
 
 MAX_TIME = 100.0  # s: longest default run; a layer still moving then reports t_stop null
@@ -205,19 +204,18 @@ def choose_scheme(scene, requested: str):
 
 def check_plan(scene, plan):
     """Refuse a plan made for another kind of scene (a plan is only checked structurally)."""
-    rheology = type(scene.rheology).__name__
-    if plan.scheme == "analytic" and rheology not in ("Inviscid", "ConstantViscosity"):
-        raise ValueError(f"plan.scheme = 'analytic' cannot run a {rheology} scene")
-    if plan.scheme == "analytic" and rheology == "ConstantViscosity":
-        nu = scene.rheology.nu
-        if validation.is_concrete(nu) and float(nu) != 0.0:
-            raise ValueError(f"plan.scheme = 'analytic' was made for an inviscid scene; this one "
-                             f"has nu = {float(nu):g} m^2/s (plan again with jaxflow.plan)")
-    if plan.scheme in ("projection", "moving-interface") and rheology == "Inviscid":
+    r = scene.rheology
+    nu = getattr(r, "nu", None)
+    traced_nu = nu is not None and not validation.is_concrete(nu)  # an inviscid plan may be
+    if plan.scheme == "analytic" and not r.inviscid and not traced_nu:  # differentiated in nu
+        shown = f"nu = {float(nu):g} m^2/s" if nu is not None else f"rheology '{r.name}'"
+        raise ValueError(f"plan.scheme = 'analytic' was made for an inviscid scene; this one "
+                         f"has {shown} (plan again with jaxflow.plan)")
+    if plan.scheme in ("projection", "moving-interface") and r.inviscid:
         raise ValueError(f"plan.scheme = '{plan.scheme}' cannot run an inviscid scene")
-    if plan.scheme == "moving-interface" and rheology != "ConstantViscosity":
+    if plan.scheme == "moving-interface" and not isinstance(r, ConstantViscosity):
         raise ValueError(f"plan.scheme = 'moving-interface' supports rheology 'constant' only; "
-                         f"got {rheology}")
+                         f"got '{r.name}'")
 
 
 def block_size(nz, record_every):

@@ -165,7 +165,7 @@ def test_side_walls_shorten_the_run():
     assert plain > stops[0] > stops[1] > stops[2] > 0.0
 
 
-# -- derivatives ------------------------------------------------------------------------------------
+# -- derivatives -------------------------------------------------------------------------------
 def test_gradients_with_respect_to_source_parameters():
     # d/d(front amplitude, front decay, wall friction, channel width) of b at two times, t_stop
     # and U at one point: forward mode (jax.jacfwd), reverse mode (jax.jacrev) and the

@@ -22,11 +22,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import jaxflow as jf
+from jaxflow import timegrid
 from jaxflow._pytree import along
-from jaxflow.observables import resolved_curvature
 from jaxflow.calibrate.model import Misfit
+from jaxflow.observables import resolved_curvature
+from jaxflow.rheology import ConstantViscosity
+from jaxflow.scene import Scene
 from jaxflow.schemes import projection
+from jaxflow.simulate import simulate, simulate_batch
 
 C_SOURCE = pathlib.Path(__file__).with_name("projection.c")
 C_FLAGS = ("-O3", "-march=native", "-shared", "-fPIC")
@@ -35,7 +38,7 @@ BATCH = 64
 
 
 def default_scene(theta_deg=22.0, nu=5e-5, delta_deg=26.0):
-    return jf.Scene.from_degrees(theta_deg, delta_deg, rheology=jf.ConstantViscosity(nu))
+    return Scene.from_degrees(theta_deg, delta_deg, rheology=ConstantViscosity(nu))
 
 
 def interleaved(candidates, repeats):
@@ -131,8 +134,8 @@ def run_numpy(scene, plan):
 def forward(repeats, workdir):
     """JAX against C and NumPy: constant nu, nz = 200, theta = 22 deg, b every step, to t_stop."""
     scene = default_scene()
-    plan = jf.plan(scene, nz=200)
-    run = jax.jit(lambda s: jf.simulate(s, plan=plan))
+    plan = timegrid.plan(scene, nz=200)
+    run = jax.jit(lambda s: simulate(s, plan=plan))
     compile_s, sol = timed_first_call(lambda: run(scene))
     t_stop = float(sol.t_stop)
     steps_to_stop = int(math.ceil(t_stop / plan.dt))
@@ -168,7 +171,7 @@ def three_slope_misfit(nz):
 
     interface, stops = [], []
     for theta in SLOPES:
-        sol = jf.simulate(default_scene(theta), nz=nz)
+        sol = simulate(default_scene(theta), nz=nz)
         t = np.linspace(0.02, 0.9 * float(sol.t_stop), 12)
         b = np.interp(t, np.asarray(sol.t), np.asarray(sol.b))
         interface.append(InterfaceObservation(theta, t, b, 1e-4, None, "<bench>"))
@@ -221,14 +224,14 @@ def memory(n_steps=100_000, nz=200):
     scene = default_scene(theta_deg=26.0 - 1e-3)  # slow: it is still moving after n_steps steps
     dz = float(scene.h) / nz
     dt = 0.9 * dz**2 / (2.0 * 5e-5)
-    plan = jf.plan(scene, nz=nz, t_end=n_steps * dt, snapshots=(0.0,))
+    plan = timegrid.plan(scene, nz=nz, t_end=n_steps * dt, snapshots=(0.0,))
 
     def mean_b(nu):
-        return jnp.mean(jf.simulate(scene.replace(rheology=jf.ConstantViscosity(nu)),
+        return jnp.mean(simulate(scene.replace(rheology=ConstantViscosity(nu)),
                                     plan=plan).b)
 
     def mean_b_derivative(nu):  # the calibration's forward mode (Misfit.value_and_gradient)
-        s, ds = along(lambda nu: scene.replace(rheology=jf.ConstantViscosity(nu)), (nu,),
+        s, ds = along(lambda nu: scene.replace(rheology=ConstantViscosity(nu)), (nu,),
                       (jnp.ones(1),))
         return jnp.mean(projection.solve_jvp(s, ds, plan)[1].b)
 
@@ -247,12 +250,12 @@ def batch(repeats, size=BATCH):
     """Per-simulation cost of a vmapped batch of ``size`` viscosities against one run."""
     nus = np.geomspace(2e-5, 5e-5, size)
     scenes = [default_scene(nu=float(nu)) for nu in nus]
-    plan = jf.plan(scenes[-1], nz=200)
-    single = jax.jit(lambda s: jf.simulate(s, plan=plan))
+    plan = timegrid.plan(scenes[-1], nz=200)
+    single = jax.jit(lambda s: simulate(s, plan=plan))
     compile_single, _ = timed_first_call(lambda: single(scenes[0]))
-    compile_batch, _ = timed_first_call(lambda: jf.simulate_batch(scenes, plan))
+    compile_batch, _ = timed_first_call(lambda: simulate_batch(scenes, plan))
     times = interleaved({"single": lambda: jax.block_until_ready(single(scenes[-1])),
-                         "batch": lambda: jax.block_until_ready(jf.simulate_batch(scenes, plan))},
+                         "batch": lambda: jax.block_until_ready(simulate_batch(scenes, plan))},
                         max(1, repeats // 2))
     return {"size": size, "devices": len(jax.devices()), "single_ms": 1e3 * times["single"],
             "batch_ms": 1e3 * times["batch"], "per_simulation_ms": 1e3 * times["batch"] / size,

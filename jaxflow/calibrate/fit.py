@@ -42,6 +42,7 @@ import numpy as np
 import optax
 
 from jaxflow._files import atomic_write
+from jaxflow._provenance import provenance
 from jaxflow.calibrate.campaign import UNITS
 from jaxflow.calibrate.model import Misfit
 
@@ -266,6 +267,7 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
         "history": history, "wall_time_s": spent + time.perf_counter() - start,
         "misfit_definition": "sum over observations of ((model - data) / sigma)^2",
         "optimizer": "optax.lbfgs (zoom line search), bounds by sigmoid (log-sigmoid for nu)",
+        "provenance": provenance([campaign.path, *getattr(campaign.dataset, "files", ())]),
     }
     if json_path:
         write_json(json_path, record)

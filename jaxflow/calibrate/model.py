@@ -5,10 +5,12 @@ U(Z) samples and stopping times, all slopes together. Free parameters are optimi
 unconstrained variable x mapped into their bounds: p = low + (high - low) sigmoid(x), in log space
 for nu. Each slope has its own static plan (a static argument of the jitted solver), built once
 per campaign at the corner of the parameter box that needs the most steps (each parameter at its
-``worst`` bound: nu and mu2 high, delta low, ...); it fixes only the largest number of steps, and
-each evaluation takes the CFL step (30) of the parameters it evaluates, so its cost follows them. A slope is simulated only as far as its last observation, or until the
+``worst`` bound: nu and mu2 high, delta low, ...). For constant viscosity it fixes only the
+largest number of steps, and each evaluation takes the CFL step (30) of the parameters it
+evaluates, so its cost follows them (an adaptive plan); mu(I) and side-wall campaigns keep the
+corner's fixed grid. A slope is simulated only as far as its last observation, or until the
 layer has stopped when a stopping time is observed; b is reconstructed only at the observation
-times, from the profiles of the two steps around each (``Solution.snapshot_b``, equal to
+times, from the profiles of the two steps around each (``Solution.sample_b``, equal to
 interpolating b recorded at every step), and the steps after the stop are skipped
 (``economical=False`` runs every slope to its stopping bound, records b at every step and skips
 nothing, to measure what this saves: ``benchmarks/run_length.py``). The slopes run with

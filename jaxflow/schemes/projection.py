@@ -9,9 +9,9 @@ at the bed) and U_{nz+1} = U_nz (free surface, the top flux vanishes), a step is
   U^{n+1} = max(U^{n+1/2}, 0), under the CFL condition (30);
 * implicit (constant viscosity; the backward-Euler option mentioned in section 4.2): U^{n+1} is
   the exact solution of the discrete obstacle problem U >= 0, M U - f >= 0, U . (M U - f) = 0 with
-  M = I - dt nu D2 (D2 the three-point Laplacian with the ghosts above) and f = U^n - dt S(t^n). M is a
-  tridiagonal M-matrix, so the solution is unique and obeys the maximum principle for every dt;
-  because U^n increases with Z its contact set {U = 0} is a bottom interval, for which the
+  M = I - dt nu D2 (D2 the three-point Laplacian with the ghosts above) and f = U^n - dt S(t^n).
+  M is a tridiagonal M-matrix, so the solution is unique and obeys the maximum principle for
+  every dt; because U^n increases with Z its contact set {U = 0} is a bottom interval, for which the
   Brennan-Schwartz elimination (eliminate from the free surface down, then substitute upwards from
   the bed with the projection at every cell) is exact. Both sweeps are first-order recurrences,
   run as ``lax.associative_scan``: ``tests/test_implicit.py`` checks the complementarity conditions
@@ -75,7 +75,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from jaxflow._pytree import along
 from jaxflow.grid import Grid
@@ -87,6 +86,7 @@ from jaxflow.observables import (
 )
 from jaxflow.solution import Solution
 from jaxflow.timegrid import BLOCK_CELLS, blocks_needed, time_step
+
 
 class Aux(NamedTuple):
     """What a step needs besides U, prepared once per run from the scene (and differentiated

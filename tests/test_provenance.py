@@ -1,0 +1,71 @@
+"""Every JSON the command line writes says how it was made; compiled programs are kept between
+runs (issue 14, items 2 and 3)."""
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from jaxflow import __version__
+from jaxflow.cli import main
+
+KEYS = {"version", "command", "jax_version", "devices", "inputs", "timestamp"}
+
+
+def check(record, inputs=()):
+    p = record["provenance"]
+    assert set(p) == KEYS
+    assert p["version"] == __version__ and p["devices"] and p["command"]
+    for path in inputs:
+        assert p["inputs"][str(path)] == hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_simulate_records_its_provenance(tmp_path):
+    source = tmp_path / "S.csv"
+    source.write_text("t,S\n0,0.2\n1,0.8\n")
+    out = tmp_path / "r.json"
+    assert main(["simulate", "--nz", "20", "--quiet", "--source-file", str(source),
+                 "--json", str(out)]) == 0
+    record = json.loads(out.read_text())
+    check(record, [source])
+    assert record["source"]["kind"] == "tabulated"
+
+
+def test_calibrate_records_its_provenance():
+    import dataclasses
+    import pathlib
+
+    from jaxflow.calibrate import calibrate, load_campaign
+
+    campaign = load_campaign("calibration/quickstart.toml")
+    record = calibrate(dataclasses.replace(campaign, steps=0), log=lambda msg: None)
+    check(record, [pathlib.Path(campaign.path), *map(pathlib.Path, campaign.dataset.files)])
+
+
+def test_version_option():
+    run = subprocess.run([sys.executable, "-m", "jaxflow.cli", "--version"], capture_output=True,
+                         text=True, timeout=120)
+    assert run.returncode == 0 and run.stdout.strip() == f"jaxflow {__version__}"
+
+
+@pytest.mark.parametrize("setting", ["folder", "off"])
+def test_compiled_programs_are_kept_between_runs(tmp_path, setting):
+    # The command line keeps JAX's compiled programs in JAXFLOW_CACHE_DIR (or the user's cache
+    # folder); "off" keeps none. (That a second run is faster is measured, not asserted:
+    # docs/warm_start.md.)
+    cache = tmp_path / "cache"
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env["JAXFLOW_CACHE_DIR"] = str(cache) if setting == "folder" else "off"
+    env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")
+    run = subprocess.run([sys.executable, "-m", "jaxflow.cli", "simulate", "--nz", "20",
+                          "--quiet"], capture_output=True, text=True, timeout=300, env=env,
+                         cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    kept = list(cache.rglob("*")) if cache.exists() else []
+    if setting == "folder":
+        assert kept
+    else:
+        assert not kept and not (tmp_path / "xdg").exists()
