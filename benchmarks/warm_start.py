@@ -15,11 +15,7 @@ import tempfile
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-COMMANDS = {
-    "simulate (default scene)": ["simulate", "--quiet"],
-    "calibrate calibration/quickstart.toml": ["calibrate", "calibration/quickstart.toml",
-                                              "--quiet"],
-}
+COMMANDS = (["simulate", "--quiet"], ["calibrate", "calibration/quickstart.toml", "--quiet"])
 
 
 def timed(args, cache, out):
@@ -33,7 +29,7 @@ def timed(args, cache, out):
 
 def main():
     rows = []
-    for name, args in COMMANDS.items():
+    for args in COMMANDS:
         with tempfile.TemporaryDirectory() as folder:
             cache, out = pathlib.Path(folder) / "cache", pathlib.Path(folder) / "r.json"
             cold = timed(args, cache, out)
