@@ -26,4 +26,4 @@ def provenance(inputs=()):
     return {"version": __version__, "command": list(sys.argv), "jax_version": jax.__version__,
             "devices": [str(d) for d in jax.devices()],
             "inputs": {str(p): sha256(p) for p in inputs if p},
-            "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat()}
+            "timestamp": datetime.datetime.now(datetime.UTC).isoformat()}
