@@ -199,19 +199,42 @@ def source_from_args(args):
     return source
 
 
+NO_STOP_HORIZON = 10.0  # s: how long a layer that never stops is simulated without --t-end
+
+
+def warn(message):
+    """One line on stderr, whatever --quiet says: what the run ignored or chose for the user."""
+    print(f"jaxflow: warning: {one_line(message)}", file=sys.stderr)
+
+
 def run_simulate(args, log):
     import jax
 
     from jaxflow import timegrid
     from jaxflow.plotting import plot_solution
+    from jaxflow.scene import validate
     from jaxflow.simulate import simulate
 
     check_outputs(_outputs(args, "json", "plot"))
     scene = scene_from_args(args)
+    t_end = args.t_end
+    if t_end is None and not math.isfinite(timegrid.stopping_bound(validate(scene))):
+        t_end = NO_STOP_HORIZON
+        warn(f"the layer never stops (S <= 0 for good: theta >= delta, eq. 11, or the source); "
+             f"running to t = {t_end:g} s: give --t-end for another end")
     plan = timegrid.plan(scene, scheme=args.scheme, preset=args.preset, nz=args.nz,
-                         t_end=args.t_end, snapshots=args.snapshots, courant=args.courant,
+                         t_end=t_end, snapshots=args.snapshots, courant=args.courant,
                          record_every=args.record_every, dtype=args.dtype,
                          interface=args.interface, dt_max=args.dt_max, stepping=args.stepping)
+    for option, applies in (("--nu", args.rheology == "constant"),
+                            ("--mu2-deg", args.rheology == "mu-i"),
+                            ("--dt-max", plan.scheme == "moving-interface"),
+                            ("--interface", plan.scheme == "projection"),
+                            ("--stepping", plan.scheme == "projection"),
+                            ("--courant", plan.scheme != "analytic")):
+        if option in args.given and not applies:
+            warn(f"{option} does not apply to rheology '{args.rheology}' with scheme "
+                 f"'{plan.scheme}'; ignored")
     steps = (f"steps of at most {plan.dt:.3g} s" if plan.scheme == "moving-interface"
              else f"{plan.n_steps} steps of {plan.dt:.3g} s")
     log(f"jaxflow: {plan.reason}; nz = {plan.nz}, {steps} to t = {plan.t_end:.4g} s")
@@ -389,6 +412,9 @@ def compilation_cache():
 
 def main(argv=None):
     args = build_parser().parse_args(argv)
+    # the options typed (before their '=' if any), to say which of them a run ignores
+    args.given = {a.split("=")[0] for a in (sys.argv[1:] if argv is None else argv)
+                  if str(a).startswith("--")}
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     compilation_cache()
     try:

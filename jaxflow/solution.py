@@ -9,6 +9,8 @@ import numpy as np
 from jaxflow._pytree import pytree_dataclass, static
 from jaxflow.timegrid import Plan
 
+MAX_JSON_RECORDS = 20_000  # b(t) samples at most in a JSON record (a few hundred kB)
+
 
 @pytree_dataclass
 class Solution:
@@ -51,14 +53,20 @@ class Solution:
     def scheme(self) -> str:
         return self.plan.scheme
 
-    def to_dict(self) -> dict:
-        """JSON-ready dictionary (lists and floats; a missing stop is None)."""
+    def to_dict(self, max_records=MAX_JSON_RECORDS) -> dict:
+        """JSON-ready dictionary (lists and floats; a missing stop is None). b(t) is thinned to
+        at most ``max_records`` + 1 samples, keeping the last (``records_thinned_by`` says by how
+        much): t_stop, t_c and b_min are computed from every record."""
         t_stop = float(self.t_stop)
+        t, b = np.asarray(self.t, dtype=float), np.asarray(self.b, dtype=float)
+        every = max(1, -(-(len(t) - 1) // max_records))
+        keep = np.unique(np.r_[0:len(t):every, len(t) - 1])
         return {
             "scheme": self.plan.scheme,
             "reason": self.plan.reason,
-            "t": np.asarray(self.t, dtype=float).tolist(),
-            "b": np.asarray(self.b, dtype=float).tolist(),
+            "t": t[keep].tolist(),
+            "b": b[keep].tolist(),
+            "records_thinned_by": every,
             "t_stop": t_stop if math.isfinite(t_stop) else None,
             "t_c": float(self.t_c),
             "b_min": float(self.b_min),

@@ -69,3 +69,21 @@ def test_compiled_programs_are_kept_between_runs(tmp_path, setting):
         assert kept
     else:
         assert not kept and not (tmp_path / "xdg").exists()
+
+
+def test_options_that_do_not_apply_and_a_layer_that_never_stops_are_said(tmp_path, capsys):
+    # issue 14, item 4: a warning (one line on stderr) for an option the run ignores; theta >
+    # delta without --t-end runs to a short horizon (10 s) with a warning, and the JSON's b(t) is
+    # thinned to at most 20000 records (the 100 s run wrote 31 MB).
+    out = tmp_path / "r.json"
+    assert main(["simulate", "--rheology", "inviscid", "--nu", "1e-4", "--quiet", "--json",
+                 str(out)]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["jaxflow: warning: --nu does not apply to rheology 'inviscid' with scheme "
+                   "'analytic'; ignored"]
+    assert main(["simulate", "--theta", "27", "--quiet", "--json", str(out)]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "never stops" in err[0] and "--t-end" in err[0]
+    record = json.loads(out.read_text())
+    assert record["numerics"]["t_end"] == 10.0 and record["t_stop"] is None
+    assert len(record["t"]) <= 20_001 and out.stat().st_size < 2e6
