@@ -139,6 +139,9 @@ def build_parser():
                         "add)")
     s.add_argument("--json", metavar="PATH", help="write the results as JSON")
     s.add_argument("--plot", metavar="PATH", help="write b(t) and U(Z) as a PNG")
+    s.add_argument("--csv", metavar="DIR", help="write b.csv (t,b) and U.csv (t,Z,U) into DIR")
+    s.add_argument("--csv-after-stop", action="store_true",
+                   help="b.csv continues after the stop (default: it ends at the stop)")
     s.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     c = sub.add_parser("calibrate", help="fit nu, delta or mu2 to a data set (a campaign TOML)")
     c.add_argument("campaign", help="campaign file, see calibration/README.md")
@@ -152,6 +155,8 @@ def build_parser():
     c.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     f = sub.add_parser("figures", help="recompute the paper's Figures 5, 10-16 and Table 1")
     f.add_argument("--out", default="figures", help="output folder (figures)")
+    f.add_argument("--only", metavar="LIST",
+                   help="some of them: figure numbers or table1, e.g. 5,13 (default: all)")
     f.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     b = sub.add_parser("bench", help="time a forward run and a gradient against a C loop")
     b.add_argument("--quick", action="store_true", help="fewer repetitions (under a minute)")
@@ -169,7 +174,7 @@ def scene_from_args(args):
     # theta, delta, h, b0 and nu are checked by jaxflow.plan (scene.validate); mu2 is checked here
     # in the degrees the user typed.
     if args.rheology == "mu-i":
-        validation.check_range("mu2-deg", args.mu2_deg, args.delta, 90.0, low_open=True,
+        validation.check_range("mu2-deg", args.mu2_deg, args.delta, 56.3, low_open=True,
                                high_open=True, unit="deg (mu2 must exceed mu_s = tan delta)")
     cls = RHEOLOGIES[args.rheology]  # its parameters from the options of the same name
     rheology = cls(**{p.field: float(p.to_field(getattr(args, p.name, p.default)))
@@ -215,7 +220,12 @@ def run_simulate(args, log):
     from jaxflow.scene import validate
     from jaxflow.simulate import simulate
 
-    check_outputs(_outputs(args, "json", "plot"))
+    outputs = _outputs(args, "json", "plot")
+    if args.csv is not None:
+        if args.csv == "":
+            raise ValueError("--csv is empty; give a folder")
+        outputs += [("--csv", os.path.join(args.csv, name)) for name in ("b.csv", "U.csv")]
+    check_outputs(outputs, [("--source-file", args.source_file)] if args.source_file else ())
     scene = scene_from_args(args)
     t_end = args.t_end
     if t_end is None and not math.isfinite(timegrid.stopping_bound(validate(scene))):
@@ -260,6 +270,10 @@ def run_simulate(args, log):
                                                  if args.rheology == "constant" else ""))
             pending.append((staged(args.plot, lambda tmp: plot_solution(sol, tmp, title)),
                             args.plot))
+        if args.csv is not None:
+            for name, write in _tidy_csv(sol, args.csv_after_stop).items():
+                path = os.path.join(args.csv, name)
+                pending.append((staged(path, write), path))
         for tmp, final in pending:
             commit(tmp, final)
     except BaseException:
@@ -270,6 +284,31 @@ def run_simulate(args, log):
     for _, final in pending:
         log(f"jaxflow: wrote {final}")
     return 0
+
+
+def _tidy_csv(sol, after_stop=False):
+    """{file name: writer} of b(t) (t,b; up to the stop unless ``after_stop``) and of the
+    profiles U(Z, t) (t,Z,U, one row per time and height), SI units."""
+    import numpy as np
+
+    t, b = np.asarray(sol.t, float), np.asarray(sol.b, float)
+    t_stop = float(sol.t_stop)
+    if not after_stop and math.isfinite(t_stop):
+        last = int(np.searchsorted(t, t_stop, side="right"))  # the first record at rest, kept
+        t, b = t[:last + 1], b[:last + 1]
+    Z = np.asarray(sol.Z, float)
+    rows = [(ts, z, u) for ts, U in zip(np.asarray(sol.snapshot_times, float),
+                                        np.asarray(sol.U, float), strict=True)
+            for z, u in zip(Z, U, strict=True)]
+    head = f"# jaxflow simulate ({sol.scheme}), SI units\n"
+
+    def writer(header, values):
+        def write(tmp):
+            with open(tmp, "w") as f:
+                f.write(head + header + "\n")
+                f.writelines(",".join(f"{x:.9g}" for x in row) + "\n" for row in values)
+        return write
+    return {"b.csv": writer("t,b", zip(t, b, strict=True)), "U.csv": writer("t,Z,U", rows)}
 
 
 def run_calibrate(args, log):
@@ -325,8 +364,9 @@ def run_calibrate(args, log):
 
 
 def run_figures(args, log):
-    from jaxflow.figures import make_all
+    from jaxflow.figures import make_all, select
 
+    names = select(args.only)  # checked before any work
     if args.out == "":
         raise ValueError("--out is empty; give a folder")
     out = os.path.abspath(args.out)
@@ -340,7 +380,7 @@ def run_figures(args, log):
         raise ValueError(f"--out = {args.out!r}: cannot create it ({err.strerror})") from None
     start = time.perf_counter()
     try:
-        results = make_all(stage, log)
+        results = make_all(stage, log, names)
         for record in results.values():
             record["png"] = os.path.join(out, os.path.basename(record["png"]))
         _dump_json({"source": "jaxflow figures: model curves recomputed; experimental values "

@@ -258,11 +258,25 @@ ALL = {"figure05": figure_5, "figure10": figure_10, "figure11": figure_11,
        "figure15": figure_15, "figure16": figure_16, "table1": table_1}
 
 
-def make_all(out, log=print):
-    """Every figure into ``out``; returns {name: numbers}."""
+def select(only):
+    """The names of ALL picked by a list like "5,13,table1" (figure numbers or names)."""
+    if only is None:
+        return tuple(ALL)
+    picked = []
+    for item in (x.strip() for x in only.split(",") if x.strip()):
+        name = f"figure{int(item):02d}" if item.isdigit() else item
+        if name not in ALL:
+            raise ValueError(f"--only = {only!r}: {item!r} is not one of: 5, 10, 11, 12, 13, 14, "
+                             "15, 16, table1")
+        picked.append(name)
+    return tuple(dict.fromkeys(picked))
+
+
+def make_all(out, log=print, names=None):
+    """The figures ``names`` (default: all) into ``out``; returns {name: numbers}."""
     pathlib.Path(out).mkdir(parents=True, exist_ok=True)
     results = {}
-    for name, make in ALL.items():
+    for name in names or ALL:
         log(f"jaxflow figures: {name} ...")
-        results[name] = make(out)
+        results[name] = ALL[name](out)
     return results

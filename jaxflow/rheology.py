@@ -127,7 +127,7 @@ class MuI(Rheology):
 
     name = "mu-i"
     parameters = (
-        Parameter("mu2_deg", "mu2", "deg", 28.0, (0.0, 90.0),
+        Parameter("mu2_deg", "mu2", "deg", 28.0, (0.0, 56.3),
                   "friction angle at large I, arctan(mu2) (eq. 42); must exceed delta",
                   low_open=True, high_open=True, degrees=True),
         Parameter("I0", "I0", "1", 0.279, (0.0, 10.0), "inertial number scale (eq. 42)",
@@ -136,6 +136,14 @@ class MuI(Rheology):
         Parameter("phi", "phi", "1", 0.62, (0.0, 1.0), "volume fraction (eq. 40)",
                   low_open=True, worst="low"),
     )
+
+    @classmethod
+    def from_degrees(cls, mu2_deg=28.0, **kwargs):
+        """MuI with mu2 = tan(mu2_deg), the friction angle at large I in degrees, as on the
+        command line (--mu2-deg) and in campaigns (mu2_deg)."""
+        import math
+
+        return cls(mu2=math.tan(math.radians(mu2_deg)), **kwargs)
 
     def _pressure(self, depth, scene):
         return scene.g * jnp.cos(scene.theta) * jnp.maximum(depth, 0.0)

@@ -20,6 +20,7 @@ from jaxflow.sources import Friction, Source, Tabulated
 
 GRAVITY = 9.81  # m/s^2, the value used in the paper
 MIN_THICKNESS, MAX_THICKNESS = 1e-9, 1e3  # m: the valid range of h
+MAX_FRICTION_COEFFICIENT = 1.5  # tan(56 deg): above it, mu2 is taken for an angle in degrees
 
 #: Defaults of eq. (18) and section 3.2.
 DEFAULTS = dict(theta_deg=22.0, delta_deg=26.0, h=0.02, b0=0.005)
@@ -163,6 +164,10 @@ def validate(scene: Scene) -> Scene:
         r = scene.rheology
         mu_s = math.tan(math.radians(delta)) if delta is not None else 0.0
         mu2 = check("mu2", r.mu2, mu_s, low_open=True)
+        if mu2 is not None and mu2 > MAX_FRICTION_COEFFICIENT:
+            raise ValueError(f"mu2 = {mu2:g} is out of range; valid range ({mu_s:.4g}, "
+                             f"{MAX_FRICTION_COEFFICIENT:g}]: mu2 is a friction coefficient, "
+                             f"tan of the angle (for {mu2:g} deg use MuI.from_degrees({mu2:g}))")
         if mu2 is not None:
             check("mu2_deg", math.degrees(math.atan(mu2)), delta or 0.0, 90.0, low_open=True,
                   high_open=True, unit="deg (must exceed delta)")

@@ -66,7 +66,7 @@ def test_a_run_that_does_not_stop_reports_null(tmp_path):
     (["--theta", "abc"], "argument --theta: invalid float value: 'abc'"),
     (["--profile", "parabolic"], "argument --profile: invalid choice: 'parabolic'"),
     (["--rheology", "mu-i", "--mu2-deg", "25"],
-     "mu2-deg = 25 is out of range; valid range (26, 90)"),
+     "mu2-deg = 25 is out of range; valid range (26, 56.3)"),
     (["--scheme", "moving-interface", "--dt-max", "0"], "dt_max = 0 is out of range"),
     (["--scheme", "moving-interface", "--rheology", "inviscid"],
      "scheme = 'moving-interface' needs nu > 0"),

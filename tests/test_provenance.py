@@ -87,3 +87,27 @@ def test_options_that_do_not_apply_and_a_layer_that_never_stops_are_said(tmp_pat
     record = json.loads(out.read_text())
     assert record["numerics"]["t_end"] == 10.0 and record["t_stop"] is None
     assert len(record["t"]) <= 20_001 and out.stat().st_size < 2e6
+
+
+def test_simulate_writes_tidy_csv(tmp_path):
+    # issue 14, item 2: b(t) as t,b up to the stop (the first record at rest ends it) and the
+    # profiles as t,Z,U, one row per time and height, both with a comment header in SI units.
+    import numpy as np
+
+    out = tmp_path / "csv"
+    assert main(["simulate", "--nz", "20", "--quiet", "--snapshots", "0,0.2", "--csv",
+                 str(out), "--json", str(tmp_path / "r.json")]) == 0
+    record = json.loads((tmp_path / "r.json").read_text())
+    b = np.loadtxt(out / "b.csv", delimiter=",", skiprows=2)
+    U = np.loadtxt(out / "U.csv", delimiter=",", skiprows=2)
+    assert (out / "b.csv").read_text().splitlines()[1] == "t,b"
+    assert b[-1, 0] >= record["t_stop"] > b[-2, 0] and b[-1, 1] == 0.02
+    assert U.shape == (2 * 20, 3) and set(U[:, 0]) == {0.0, 0.2}
+    np.testing.assert_allclose(U[20:, 2], record["profiles"][1]["U"], rtol=1e-8)
+
+
+def test_figures_only_some(tmp_path):
+    assert main(["figures", "--only", "table1", "--quiet", "--out", str(tmp_path / "f")]) == 0
+    assert sorted(p.name for p in (tmp_path / "f").iterdir()) == ["figures.json", "table1.png"]
+    assert main(["figures", "--only", "7", "--quiet", "--out", str(tmp_path / "g")]) == 2
+    assert not (tmp_path / "g").exists()

@@ -103,3 +103,11 @@ def test_overflowing_profile_and_runaway_step_counts_are_refused():
         jf.simulate(jf.Scene.from_degrees(22.0, 26.0, h=6.0, profile=jf.ExponentialProfile()))
     with pytest.raises(ValueError, match="CFL condition, eq. 30"):
         jf.simulate(jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(1e3)))
+
+
+def test_mu2_given_as_an_angle_is_refused_with_a_hint():
+    # issue 14, item 4: MuI takes a coefficient, the command line and campaigns an angle in
+    # degrees; a coefficient above 1.5 (tan 56 deg) is taken for an angle and refused.
+    with pytest.raises(ValueError, match=r"mu2 = 28 is out of range.*MuI.from_degrees\(28\)"):
+        jf.simulate(jf.Scene.from_degrees(22.0, 26.0, rheology=jf.MuI(mu2=28.0)), nz=20)
+    assert jf.MuI.from_degrees(28.0).mu2 == pytest.approx(0.5317094316614788, rel=1e-15)
