@@ -154,7 +154,8 @@ def test_vanishing_viscosity_approaches_the_inviscid_solution(dtype, record_prop
     assert t_stop <= t0
     assert abs(t_stop - (t0 - gap)) <= half_cell_gap
     # b(t): the capped reconstruction of eq. (32) claims b within about a cell of the exact
-    # inviscid interface when the parabolic zone (nu alpha / S ~ 1e-6 m) is unresolved (docs/design.md, design notes);
+    # inviscid interface when the parabolic zone (nu alpha / S ~ 1e-6 m) is unresolved
+    # (docs/design.md, design notes);
     # bound: two cells before 0.9 t_stop (the last 10% is where the boundary layer shifts the stop).
     # Measured: 1.15 cells.
     t = np.asarray(sol.t, float)
