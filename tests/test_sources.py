@@ -174,7 +174,9 @@ def test_gradients_with_respect_to_source_parameters():
     from jaxflow.schemes.projection import solve_jvp
 
     base = jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(5e-5))
-    plan = jf.plan(base.replace(source=Friction() + FrontPassage(0.05, 0.2) + SideWalls(0.2, 0.2)),
+    # planned for the longest run of the windows below (largest front, weakest walls)
+    plan = jf.plan(base.replace(source=Friction() + FrontPassage(0.06, 0.24) + SideWalls(0.16,
+                                                                                      0.24)),
                    nz=50, snapshots=(0.2,), samples=(0.15, 0.4))
 
     def scene_of(A, T, mu_w, W):
@@ -191,6 +193,14 @@ def test_gradients_with_respect_to_source_parameters():
         rev = jax.jacrev(scalars, argnums=argnum)(*x0)
         np.testing.assert_allclose(np.asarray(rev), np.asarray(fwd), rtol=1e-9)
         assert_matches_central_differences(scalars, x0, argnum, fwd)
+    # and across a window of each parameter (+-20%, where the stop and the sampled interface
+    # move across steps and cells), against central differences
+    jac = jax.jit(jax.jacfwd(scalars, argnums=(0, 1, 2, 3)))
+    for argnum in range(4):
+        for factor in (0.8, 0.9, 1.1, 1.2):
+            x = list(x0)
+            x[argnum] *= factor
+            assert_matches_central_differences(scalars, tuple(x), argnum, jac(*x)[argnum])
     # the derivative rows of the calibration along the same four directions
     x0 = tuple(jnp.asarray(x) for x in x0)
     tangent = [jax.jvp(scene_of, x0, tuple(jnp.asarray(float(i == k)) for i in range(4)))[1]
