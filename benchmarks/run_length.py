@@ -32,6 +32,8 @@ import jax
 import numpy as np
 
 import jaxflow as jf
+
+jax.config.update("jax_enable_x64", True)  # the misfits are jitted and differentiated here
 from jaxflow.bench import interleaved
 from jaxflow.calibrate import load_campaign
 from jaxflow.calibrate.model import Misfit

@@ -47,6 +47,8 @@ import jaxflow as jf
 from jaxflow import timegrid
 from jaxflow.timegrid import MIN_STEPS
 
+jax.config.update("jax_enable_x64", True)  # this script jits and differentiates in float64
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
 NU = 5e-5  # m^2/s

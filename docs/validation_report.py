@@ -14,11 +14,14 @@ import pathlib
 import platform
 import time
 
+import jax
 import numpy as np
 
 import jaxflow as jf
 from jaxflow.convergence import fitted_order as order
 from jaxflow.convergence import rms_difference
+
+jax.config.update("jax_enable_x64", True)  # this script jits and differentiates in float64
 
 HERE = pathlib.Path(__file__).resolve().parent
 OUT = HERE / "validation"

@@ -64,6 +64,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from jaxflow._numerics import x64
+
 #: Bisection halvings: 2^-64 of the widest bracket (the default horizon, 100 s) is 5e-18 s, and of
 #: h (0.02 m) 1e-21 m, below the float64 spacing of the roots sought (they then stall harmlessly
 #: on adjacent floats).
@@ -88,6 +90,7 @@ def check_source(scene):
                          "depend on time; use the projection scheme (nu > 0)")
 
 
+@x64
 def velocity(scene, t, Z):
     """U(t, Z) [m/s] of eq. (A2) (eq. (15) for a constant S); broadcasts t against Z."""
     check_source(scene)
@@ -96,6 +99,7 @@ def velocity(scene, t, Z):
     return jnp.maximum(scene.initial_velocity(Z), running_maximum(scene, t, Z)) - A
 
 
+@x64
 def interface(scene, t):
     """b(t) [m]: eq. (A3) (eq. (16) for a constant S > 0), or min(z1, z2) of eq. (A5).
 
@@ -120,6 +124,7 @@ def at_maximum(A, M):
     return A >= M - ROUND_OFF * jnp.finfo(jnp.result_type(A)).eps * (jnp.abs(A) + jnp.abs(M))
 
 
+@x64
 def stopping_time(scene, horizon=HORIZON):
     """t_stop [s]: eq. (17) for a constant S (+inf when S <= 0), eq. (A4) otherwise.
 
@@ -134,6 +139,7 @@ def stopping_time(scene, horizon=HORIZON):
     return _final_rest(scene, horizon)
 
 
+@x64
 def running_maximum(scene, t, Z, horizon=None):
     """M(t, Z) = max(0, max_{s <= t} A(s, Z)) [m/s], eq. (A1); t and Z of the same rank.
 

@@ -451,6 +451,14 @@ def compilation_cache():
 
 
 def main(argv=None):
+    """The command line; it computes with JAX's 64-bit types on throughout (float64 default)."""
+    import jax
+
+    with jax.enable_x64(True):
+        return _main(argv)
+
+
+def _main(argv):
     args = build_parser().parse_args(argv)
     # the options typed (before their '=' if any), to say which of them a run ignores
     args.given = {a.split("=")[0] for a in (sys.argv[1:] if argv is None else argv)

@@ -9,10 +9,12 @@ import jax
 import numpy as np
 
 from jaxflow import timegrid, validation
+from jaxflow._numerics import x64
 from jaxflow.scene import validate
 from jaxflow.schemes import SOLVERS
 
 
+@x64
 def simulate(scene, *, plan=None, **settings):
     """Simulate ``scene``; the least model it needs runs unless ``scheme`` says otherwise.
 
@@ -64,6 +66,7 @@ _TRACED = ("simulate() needs concrete parameters to plan its time grid; under ja
            "the plan first: plan = jaxflow.plan(scene, ...); simulate(scene, plan=plan)")
 
 
+@x64
 def simulate_batch(scenes, plan, *, devices=None):
     """Simulate many scenes on one plan at once: ``vmap`` over the batch, sharded over devices.
 

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxflow import validation
+from jaxflow._numerics import x64
 from jaxflow.rheology import ConstantViscosity
 
 MAX_TIME = 100.0  # s: longest default run; a layer still moving then reports t_stop null
@@ -224,6 +225,7 @@ def block_size(nz, record_every):
     return record_every * max(1, steps // record_every)
 
 
+@x64
 def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapshots=None,
          courant=None, record_every=None, dtype=None, interface="continuous", dt_max=DT0,
          stepping=None, samples=(), adaptive=False, track_lowest=True) -> Plan:

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxflow import timegrid
+from jaxflow._numerics import x64
 from jaxflow._pytree import along
 from jaxflow.calibrate.model import Misfit
 from jaxflow.observables import resolved_curvature
@@ -275,6 +276,7 @@ def cpu_model():
     return platform.processor() or platform.machine()
 
 
+@x64
 def run(quick=False, log=print):
     """All benchmarks; quick: fewer repetitions and a coarser gradient grid (under a minute)."""
     repeats = 5 if quick else 15

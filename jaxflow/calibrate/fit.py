@@ -42,6 +42,7 @@ import numpy as np
 import optax
 
 from jaxflow._files import atomic_write
+from jaxflow._numerics import x64
 from jaxflow._provenance import provenance
 from jaxflow.calibrate.campaign import UNITS
 from jaxflow.calibrate.model import Misfit
@@ -141,6 +142,7 @@ def uncertainty(J):
     return se, cov / np.outer(se, se), None
 
 
+@x64
 def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_every=1,
               economical=True):
     """Fit ``campaign``; returns the JSON-ready record (and writes it to ``json_path``).

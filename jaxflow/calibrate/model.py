@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxflow import timegrid
+from jaxflow._numerics import x64_methods
 from jaxflow._pytree import along
 from jaxflow.observables import threshold_height
 from jaxflow.profiles import BagnoldProfile, ExponentialProfile, LinearProfile
@@ -53,6 +54,7 @@ def source_terms(names):
     return tuple(cls for cls in OPTIONAL_TERMS if any(p.name in names for p in cls.parameters))
 
 
+@x64_methods
 class Misfit:
     """Residuals and misfit of a :class:`~jaxflow.calibrate.campaign.Campaign`."""
 
