@@ -11,19 +11,26 @@ Every member answers the same three questions, so that a scheme never branches o
   interface lying ``depth`` [m] below the free surface where the source is ``S`` [m/s^2]:
   d/dZ (nu dU/dZ) = S there and dU/dZ = 0 (eq. 7), so C0 = S / nu(interface).
 
-and declares its ``parameters`` (:class:`jaxflow.parameters.Parameter`) and whether it is
-``inviscid`` (then the exact solution of :mod:`jaxflow.analytic` applies and no flux is computed).
+and declares its ``parameters`` (:class:`jaxflow.parameters.Parameter`), whether it is
+``inviscid`` (then the exact solution of :mod:`jaxflow.analytic` applies and no flux is computed)
+and whether its viscosity is ``uniform`` (one scalar ``nu``, independent of depth and shear: what
+the moving-interface scheme and the implicit step need). ``check(scene, check)`` refuses invalid
+values with a one-line ValueError (``check(name, value, low, high, ...)`` skips traced values).
 """
 
 from __future__ import annotations
 
+import math
 from typing import ClassVar
 
 import jax.numpy as jnp
 
+from jaxflow import validation
 from jaxflow._numerics import safe_sqrt
 from jaxflow._pytree import pytree_dataclass
 from jaxflow.parameters import Parameter
+
+MAX_FRICTION_COEFFICIENT = 1.5  # tan(56 deg): above it, mu2 is taken for an angle in degrees
 
 
 class Rheology:
@@ -31,6 +38,10 @@ class Rheology:
 
     name: ClassVar[str] = "rheology"
     parameters: ClassVar[tuple] = ()
+    uniform: ClassVar[bool] = False
+
+    def check(self, scene, check):
+        """Refuse invalid parameter values (``check`` as in :func:`jaxflow.scene.validate`)."""
 
     @property
     def inviscid(self):
@@ -76,8 +87,12 @@ class ConstantViscosity(Rheology):
     nu: float = 5e-5
 
     name = "constant"
+    uniform = True
     parameters = (Parameter("nu", "nu", "m^2/s", 5e-5, (0.0, 1.0), "kinematic viscosity",
                             log=True),)
+
+    def check(self, scene, check):
+        check("nu", self.nu, 0.0, unit="m^2/s")
 
     @property
     def inviscid(self):
@@ -141,9 +156,25 @@ class MuI(Rheology):
     def from_degrees(cls, mu2_deg=28.0, **kwargs):
         """MuI with mu2 = tan(mu2_deg), the friction angle at large I in degrees, as on the
         command line (--mu2-deg) and in campaigns (mu2_deg)."""
-        import math
-
         return cls(mu2=math.tan(math.radians(mu2_deg)), **kwargs)
+
+    def check(self, scene, check):
+        """mu2 a friction coefficient above mu_s = tan(delta) and at most 1.5 (a larger value is
+        taken for an angle in degrees), I0, d, phi positive, phi <= 1."""
+        delta = validation.degrees(scene.delta)
+        concrete = validation.is_concrete(delta)
+        mu_s = math.tan(math.radians(delta)) if concrete else 0.0
+        mu2 = check("mu2", self.mu2, mu_s, low_open=True)
+        if mu2 is not None and mu2 > MAX_FRICTION_COEFFICIENT:
+            raise ValueError(f"mu2 = {mu2:g} is out of range; valid range ({mu_s:.4g}, "
+                             f"{MAX_FRICTION_COEFFICIENT:g}]: mu2 is a friction coefficient, "
+                             f"tan of the angle (for {mu2:g} deg use MuI.from_degrees({mu2:g}))")
+        if mu2 is not None:
+            check("mu2_deg", math.degrees(math.atan(mu2)), delta if concrete else 0.0, 90.0,
+                  low_open=True, high_open=True, unit="deg (must exceed delta)")
+        check("I0", self.I0, 0.0, low_open=True)
+        check("d", self.d, 0.0, low_open=True, unit="m")
+        check("phi", self.phi, 0.0, 1.0, low_open=True)
 
     def _pressure(self, depth, scene):
         return scene.g * jnp.cos(scene.theta) * jnp.maximum(depth, 0.0)

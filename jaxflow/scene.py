@@ -15,12 +15,11 @@ import jax.numpy as jnp
 from jaxflow import validation
 from jaxflow._pytree import pytree_dataclass
 from jaxflow.profiles import LinearProfile, Profile, surface_velocity
-from jaxflow.rheology import ConstantViscosity, MuI, Rheology
-from jaxflow.sources import Friction, Source, Tabulated
+from jaxflow.rheology import ConstantViscosity, Rheology
+from jaxflow.sources import Friction, Source
 
 GRAVITY = 9.81  # m/s^2, the value used in the paper
 MIN_THICKNESS, MAX_THICKNESS = 1e-9, 1e3  # m: the valid range of h
-MAX_FRICTION_COEFFICIENT = 1.5  # tan(56 deg): above it, mu2 is taken for an angle in degrees
 
 #: Defaults of eq. (18) and section 3.2.
 DEFAULTS = dict(theta_deg=22.0, delta_deg=26.0, h=0.02, b0=0.005)
@@ -78,8 +77,8 @@ class Scene:
     @property
     def constant_source(self):
         """True when S is eq. (14)'s constant (simple shear)."""
-        return not (self.source.time_dependent or self.source.depth_dependent) and all(
-            isinstance(m, Friction) for m in self.source.terms())
+        source = self.source
+        return not (source.time_dependent or source.depth_dependent) and source.simple_shear
 
     @property
     def mu_s(self):
@@ -104,13 +103,12 @@ class Scene:
             "b0": float(self.b0),
             "g": float(self.g),
             "profile": {"kind": self.profile.name, **_numbers(self.profile)},
-            "rheology": {"kind": self.rheology.name, **_numbers(self.rheology)},
+            "rheology": {"kind": self.rheology.name, **_numbers(self.rheology),
+                         **self.rheology.describe()},
             "mu_s": float(self.mu_s),
             "source_term": float(self.source_term),
             "source": self.source.describe(),
         }
-        if isinstance(self.rheology, MuI):
-            out["rheology"]["mu2_deg"] = math.degrees(math.atan(float(self.rheology.mu2)))
         return out
 
 
@@ -124,15 +122,11 @@ def validate(scene: Scene) -> Scene:
     Leaves that are tracers (inside ``jit`` or ``grad``) cannot be checked and are skipped.
     """
 
-    def check(name, value, *args, **kwargs):
-        if validation.is_concrete(value):
-            return validation.check_range(name, value, *args, **kwargs)
-        return None
-
-    check("theta", _degrees(scene.theta), 0.0, 90.0, low_open=True, high_open=True,
-                  unit="deg")
-    delta = check("delta", _degrees(scene.delta), 0.0, 90.0, low_open=True, high_open=True,
-                  unit="deg")
+    check = validation.if_concrete
+    check("theta", validation.degrees(scene.theta), 0.0, 90.0, low_open=True, high_open=True,
+          unit="deg")
+    check("delta", validation.degrees(scene.delta), 0.0, 90.0, low_open=True, high_open=True,
+          unit="deg")
     # thinner than a nanometre or thicker than a kilometre is no granular layer, and dZ^2 would
     # underflow or overflow in the schemes
     h = check("h", scene.h, MIN_THICKNESS, MAX_THICKNESS, unit="m")
@@ -150,58 +144,8 @@ def validate(scene: Scene) -> Scene:
     if not isinstance(scene.source, Source):
         raise ValueError(f"source = {scene.source!r} is not a jaxflow source (jaxflow.sources)")
     for m in scene.source.terms():
-        for p in m.parameters:
-            value = getattr(m, p.field)
-            if validation.is_concrete(value):
-                p.check(p.to_file(value))
-        if isinstance(m, Tabulated):
-            _check_series(m)
+        m.check()
     if not isinstance(scene.rheology, Rheology):
         raise ValueError(f"rheology = {scene.rheology!r} is not a jaxflow rheology")
-    if isinstance(scene.rheology, ConstantViscosity):
-        check("nu", scene.rheology.nu, 0.0, unit="m^2/s")
-    elif isinstance(scene.rheology, MuI):
-        r = scene.rheology
-        mu_s = math.tan(math.radians(delta)) if delta is not None else 0.0
-        mu2 = check("mu2", r.mu2, mu_s, low_open=True)
-        if mu2 is not None and mu2 > MAX_FRICTION_COEFFICIENT:
-            raise ValueError(f"mu2 = {mu2:g} is out of range; valid range ({mu_s:.4g}, "
-                             f"{MAX_FRICTION_COEFFICIENT:g}]: mu2 is a friction coefficient, "
-                             f"tan of the angle (for {mu2:g} deg use MuI.from_degrees({mu2:g}))")
-        if mu2 is not None:
-            check("mu2_deg", math.degrees(math.atan(mu2)), delta or 0.0, 90.0, low_open=True,
-                  high_open=True, unit="deg (must exceed delta)")
-        check("I0", r.I0, 0.0, low_open=True)
-        check("d", r.d, 0.0, low_open=True, unit="m")
-        check("phi", r.phi, 0.0, 1.0, low_open=True)
+    scene.rheology.check(scene, check)
     return scene
-
-
-def _check_series(m):
-    """A tabulated source: finite values at strictly increasing times >= 0."""
-    import numpy as np
-
-    if not (validation.is_concrete(m.times) and validation.is_concrete(m.values)):
-        return
-    t, v = np.asarray(m.times, dtype=float), np.asarray(m.values, dtype=float)
-    if t.ndim != 1 or t.shape != v.shape or t.size == 0:
-        raise ValueError(f"tabulated source: times and values must be two series of the same "
-                         f"length >= 1; got shapes {t.shape} and {v.shape}")
-    if m.quantity not in ("S", "dhdx"):
-        raise ValueError(f"tabulated source: quantity = {m.quantity!r} is not one of: S, dhdx")
-    for name, x in (("time", t), ("value", v)):
-        bad = np.flatnonzero(~np.isfinite(x))
-        if bad.size:
-            raise ValueError(f"tabulated source: {name} {bad[0] + 1} = {x[bad[0]]} is not finite")
-    if t[0] < 0.0:
-        raise ValueError(f"tabulated source: time 1 = {t[0]:g} s is out of range; valid range "
-                         "[0, inf) s")
-    steps = np.flatnonzero(np.diff(t) <= 0.0)
-    if steps.size:
-        k = steps[0] + 1
-        raise ValueError(f"tabulated source: time {k + 1} = {t[k]:g} s does not increase "
-                         f"(previous {t[k - 1]:g} s)")
-
-
-def _degrees(angle):
-    return math.degrees(float(angle)) if validation.is_concrete(angle) else angle

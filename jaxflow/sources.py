@@ -39,7 +39,9 @@ import dataclasses
 from typing import ClassVar
 
 import jax.numpy as jnp
+import numpy as np
 
+from jaxflow import validation
 from jaxflow._pytree import pytree_dataclass, static
 from jaxflow.parameters import Parameter
 
@@ -55,9 +57,18 @@ class Source:
     #: "monotone_rate" (smooth for all t >= 0, with dS/dt monotone: convex or concave), or
     #: "general" (nothing known; the exact inviscid solution then refuses the source).
     time_shape: ClassVar[str] = "general"
+    #: True for eq. (14) alone (constant in time and depth), whose closed forms apply.
+    simple_shear: ClassVar[bool] = False
 
     def value(self, scene, t, Z):
         raise NotImplementedError
+
+    def check(self):
+        """Refuse invalid parameter values (one-line ValueError); traced values are skipped."""
+        for p in self.parameters:
+            value = getattr(self, p.field)
+            if validation.is_concrete(value):
+                p.check(p.to_file(value))
 
     def knots(self, scene):
         """Times [s] at which dS/dt may jump, shape (K,); none for a smooth member."""
@@ -96,6 +107,7 @@ class Friction(Source):
 
     name = "friction"
     time_shape = "affine"
+    simple_shear = True
 
     def value(self, scene, t, Z):
         S0 = _gcos(scene) * (jnp.tan(scene.delta) - jnp.tan(scene.theta))
@@ -195,6 +207,31 @@ class Tabulated(Source):
     time_dependent = True
     time_shape = "affine"  # linear between its times, held outside them
 
+    def check(self):
+        """Finite values at strictly increasing times >= 0, a known quantity."""
+        if not (validation.is_concrete(self.times) and validation.is_concrete(self.values)):
+            return
+        t, v = np.asarray(self.times, dtype=float), np.asarray(self.values, dtype=float)
+        if t.ndim != 1 or t.shape != v.shape or t.size == 0:
+            raise ValueError(f"tabulated source: times and values must be two series of the same "
+                             f"length >= 1; got shapes {t.shape} and {v.shape}")
+        if self.quantity not in ("S", "dhdx"):
+            raise ValueError(f"tabulated source: quantity = {self.quantity!r} is not one of: S, "
+                             "dhdx")
+        for name, x in (("time", t), ("value", v)):
+            bad = np.flatnonzero(~np.isfinite(x))
+            if bad.size:
+                raise ValueError(f"tabulated source: {name} {bad[0] + 1} = {x[bad[0]]} is not "
+                                 "finite")
+        if t[0] < 0.0:
+            raise ValueError(f"tabulated source: time 1 = {t[0]:g} s is out of range; valid range "
+                             "[0, inf) s")
+        steps = np.flatnonzero(np.diff(t) <= 0.0)
+        if steps.size:
+            k = steps[0] + 1
+            raise ValueError(f"tabulated source: time {k + 1} = {t[k]:g} s does not increase "
+                             f"(previous {t[k - 1]:g} s)")
+
     def knots(self, scene):
         """The series' times [s]: S is linear between them."""
         return jnp.asarray(self.times)
@@ -274,6 +311,10 @@ class Sum(Source):
 
     def terms(self):
         return tuple(self.members)
+
+    @property
+    def simple_shear(self):
+        return all(m.simple_shear for m in self.members)
 
     def value(self, scene, t, Z):
         return sum(m.value(scene, t, Z) for m in self.members)

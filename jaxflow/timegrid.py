@@ -26,14 +26,12 @@ import numpy as np
 
 from jaxflow import validation
 from jaxflow._numerics import x64
-from jaxflow.rheology import ConstantViscosity
 
 MAX_TIME = 100.0  # s: longest default run; a layer still moving then reports t_stop null
 MIN_STEPS = 400  # time steps at least, so that b(t) is resolved even when the CFL step is large
-ANALYTIC_RECORDS = 1000  # samples of the exact b(t)
 DT0 = 1e-4  # s: first (and largest) step of the moving-interface scheme, section 4.1
 MAX_STEPS = 5_000_000  # a longer projection run is refused (memory for b(t), and hours of CPU)
-SCHEMES = ("auto", "analytic", "projection", "moving-interface")
+SCHEMES_ALLOWED = ("auto", "analytic", "projection", "moving-interface")
 DTYPES = ("float64", "float32")
 INTERFACE_CHOICES = ("continuous", "eq32", "eq31")
 STEPPINGS = ("explicit", "implicit")
@@ -173,56 +171,59 @@ class Plan:
         return self.n_steps // self.record_every
 
 
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """What :func:`plan` resolved and checked for every scheme, handed to the chosen scheme's
+    ``make_plan`` (see :mod:`jaxflow.schemes`): the scheme and why, the common settings, and
+    those only some schemes use (``dt_max``, ``adaptive``, ``track_lowest``), with
+    ``courant_given`` telling a scheme whether courant came from the preset."""
+
+    scheme: str
+    reason: str
+    nz: int
+    courant: float
+    courant_given: bool
+    stepping: str
+    dtype: str
+    record_every: int
+    interface: str
+    t_end: float
+    default_end: bool
+    snapshot_times: tuple
+    sample_times: tuple
+    dt_max: float
+    adaptive: bool
+    track_lowest: bool
+
+
 def choose_scheme(scene, requested: str):
-    """(scheme, reason): the least model the scene needs, or the one requested."""
-    validation.check_choice("scheme", requested, SCHEMES)
-    inviscid = scene.rheology.inviscid
+    """(scheme, reason): the least model the scene needs, or the one requested if it can run
+    the scene (each scheme's ``refusal`` says why not)."""
+    from jaxflow.schemes import SCHEMES
+
+    validation.check_choice("scheme", requested, SCHEMES_ALLOWED)
     if requested == "auto":
-        if inviscid and scene.constant_source:
+        if scene.rheology.inviscid and scene.constant_source:
             return "analytic", "auto: inviscid scene, exact solution eqs. (15)-(17)"
-        if inviscid:
+        if scene.rheology.inviscid:
             return "analytic", ("auto: inviscid scene, exact solution for S(t, Z) (eqs. (15)-(17) "
                                 "as a reflected problem per height, jaxflow.analytic)")
-        if isinstance(scene.rheology, ConstantViscosity):
+        if scene.rheology.uniform:
             return "projection", "auto: constant viscosity, projection scheme eqs. (28)-(32)"
         return "projection", ("auto: mu(I) rheology, conservative projection scheme "
                               "eqs. (43)-(45)")
-    if requested == "analytic" and not inviscid:
-        raise ValueError(f"scheme = 'analytic' needs an inviscid scene (nu = 0); got rheology "
-                         f"'{scene.rheology.name}'")
-    if requested in ("projection", "moving-interface") and inviscid:
-        raise ValueError(f"scheme = '{requested}' needs nu > 0; valid range nu in (0, inf) m^2/s "
-                         "(use scheme 'analytic' for an inviscid scene)")
-    if requested == "moving-interface" and not isinstance(scene.rheology, ConstantViscosity):
-        raise ValueError(f"scheme = 'moving-interface' supports rheology 'constant' only; got "
-                         f"'{scene.rheology.name}'")
-    if requested == "moving-interface" and scene.constant_source and float(
-            scene.source_term) <= 0.0:
-        raise ValueError("scheme = 'moving-interface' tracks a static layer, which needs "
-                         "theta < delta (eq. 11); use scheme 'projection'")
+    why = SCHEMES[requested].refusal(scene)
+    if why is not None:
+        raise ValueError(why)
     return requested, f"requested: {requested}"
 
 
 def check_plan(scene, plan):
-    """Refuse a plan made for another kind of scene (a plan is only checked structurally)."""
-    r = scene.rheology
-    nu = getattr(r, "nu", None)
-    traced_nu = nu is not None and not validation.is_concrete(nu)  # an inviscid plan may be
-    if plan.scheme == "analytic" and not r.inviscid and not traced_nu:  # differentiated in nu
-        shown = f"nu = {float(nu):g} m^2/s" if nu is not None else f"rheology '{r.name}'"
-        raise ValueError(f"plan.scheme = 'analytic' was made for an inviscid scene; this one "
-                         f"has {shown} (plan again with jaxflow.plan)")
-    if plan.scheme in ("projection", "moving-interface") and r.inviscid:
-        raise ValueError(f"plan.scheme = '{plan.scheme}' cannot run an inviscid scene")
-    if plan.scheme == "moving-interface" and not isinstance(r, ConstantViscosity):
-        raise ValueError(f"plan.scheme = 'moving-interface' supports rheology 'constant' only; "
-                         f"got '{r.name}'")
+    """Refuse a plan made for another kind of scene (a plan is only checked structurally, by
+    its scheme's ``check_plan``)."""
+    from jaxflow.schemes import SCHEMES
 
-
-def block_size(nz, record_every):
-    """Steps per block: about BLOCK_STEPS, a multiple of record_every, K nz <= BLOCK_CELLS."""
-    steps = max(1, min(BLOCK_STEPS, BLOCK_CELLS // nz))
-    return record_every * max(1, steps // record_every)
+    SCHEMES[plan.scheme].check_plan(scene, plan)
 
 
 @x64
@@ -242,21 +243,25 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
     record_every: record b every this many steps; stepping: "explicit" or "implicit" (projection
     scheme, constant viscosity);
     dtype: "float64" or "float32"; interface: "continuous", "eq32" or "eq31";
-    dt_max: largest time step of the moving-interface scheme [s] (its first step, section 4.1).
+    dt_max: largest time step of the moving-interface scheme [s] (its first step, section 4.1);
+    adaptive, track_lowest: see :class:`Plan` (projection scheme).
+
+    The settings every scheme shares are checked here; the chosen scheme then plans itself
+    (``make_plan`` of its module in :mod:`jaxflow.schemes`).
     """
     from jaxflow.scene import validate
+    from jaxflow.schemes import SCHEMES
 
     validate(scene)
     validation.check_choice("preset", preset, tuple(PRESETS))
     given = dict(nz=nz, courant=courant, stepping=stepping, dtype=dtype, record_every=record_every)
-    settings = {k: PRESETS[preset][k] if v is None else v for k, v in given.items()}
+    resolved = {k: PRESETS[preset][k] if v is None else v for k, v in given.items()}
     nz, courant, stepping, dtype, record_every = (
-        settings[k] for k in ("nz", "courant", "stepping", "dtype", "record_every"))
+        resolved[k] for k in ("nz", "courant", "stepping", "dtype", "record_every"))
     chosen, reason = choose_scheme(scene, scheme)
-    if chosen != "projection" and given["stepping"] is None:
+    module = SCHEMES[chosen]
+    if given["stepping"] is None and "implicit" not in module.STEPPINGS:
         stepping = "explicit"
-    if chosen == "moving-interface" and given["courant"] is None:
-        courant = 0.9
     validation.check_int("nz", nz, 4, 1_000_000)
     validation.check_int("record_every", record_every, 1)
     validation.check_choice("dtype", dtype, DTYPES)
@@ -267,12 +272,9 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
                          "reduce h or the profile's coefficients")
     validation.check_choice("interface", interface, INTERFACE_CHOICES)
     validation.check_choice("stepping", stepping, STEPPINGS)
-    if stepping == "implicit" and chosen != "projection":
-        raise ValueError(f"stepping = 'implicit' applies to the projection scheme; the scheme "
+    if stepping not in module.STEPPINGS:
+        raise ValueError(f"stepping = '{stepping}' applies to the projection scheme; the scheme "
                          f"here is '{chosen}'")
-    if stepping == "implicit" and not isinstance(scene.rheology, ConstantViscosity):
-        raise ValueError(f"stepping = 'implicit' supports rheology 'constant' only; got "
-                         f"'{scene.rheology.name}' (use stepping = 'explicit')")
     courant = validation.check_range(
         "courant", courant, 0.0, 1.0 if stepping == "explicit" else MAX_IMPLICIT_COURANT,
         low_open=True)
@@ -289,61 +291,9 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
     def checked(times, name="snapshot time"):
         return tuple(validation.check_range(name, s, 0.0, t_end, unit="s") for s in times)
 
-    snapshots = checked(snapshots)
-    samples = checked(samples, "sample time")
-    if chosen == "moving-interface":
-        dt_max = validation.check_range("dt_max", dt_max, 0.0, low_open=True, unit="s")
-        # The CFL-limited end of the run moves b by at most a fraction dY of h - b per step: about
-        # nY ln(nY) / courant steps; twice that, plus the steps of dt_max, is the budget.
-        spare = math.ceil(2.0 * nz * math.log(nz) / courant) + 10_000
-        if spare >= MAX_STEPS:
-            raise ValueError(f"nz = {nz} needs a moving-interface step budget above {MAX_STEPS}; "
-                             "use fewer cells")
-        if t_end / dt_max + spare > MAX_STEPS:
-            raise ValueError(
-                f"dt_max = {dt_max:g} s with t_end = {t_end:g} s needs more than {MAX_STEPS} "
-                f"moving-interface steps; valid range dt_max >= "
-                f"{t_end / (MAX_STEPS - spare):.3g} s")
-        return Plan(
-            scheme=chosen, reason=reason, nz=nz, n_steps=math.ceil(t_end / dt_max) + spare,
-            dt=dt_max, record_every=1, snapshot_times=snapshots, dtype=dtype,
-            courant=courant, interface="tracked", t_end=t_end, sample_times=samples,
-        )
-    if chosen == "analytic":
-        block = record_every
-        n_steps = block * math.ceil(ANALYTIC_RECORDS / block)
-        return Plan(scheme=chosen, reason=reason, nz=nz, n_steps=n_steps, dt=t_end / n_steps,
-                    record_every=record_every, snapshot_times=snapshots, dtype=dtype,
-                    courant=0.0, interface=interface, t_end=t_end, stepping=stepping,
-                    block=block, sample_times=samples)
-    # b at every step (track_lowest): the records are a thinning of it, any block size will do
-    block = block_size(nz, 1 if track_lowest else record_every)
-    nu_max = float(scene.rheology.viscosity_bound(scene))
-    dz = float(scene.h) / nz
-    if adaptive:
-        dt = float(time_step(scene, courant, t_end, nz))
-        steps = t_end / dt
-    else:
-        dt_cfl = courant * dz**2 / (2.0 * nu_max) if nu_max > 0 else math.inf
-        steps = max(t_end / dt_cfl, MIN_STEPS)
-    if steps / block + 1 > MAX_STEPS // block:
-        if block > MAX_STEPS // 2:
-            raise ValueError(f"record_every = {record_every} is larger than the run allows; valid "
-                             f"range 1 <= record_every <= {MAX_STEPS // 2}")
-        raise ValueError(
-            f"nu_max = {nu_max:g} m^2/s with nz = {nz} needs {steps:.3g} time steps (CFL "
-            f"condition, eq. 30) to reach t_end = {t_end:g} s; at most {MAX_STEPS} are allowed: "
-            "use fewer cells or a shorter run")
-    if adaptive:  # whole blocks past t_end at the planned step; each run takes its own
-        n_steps = block * int(blocks_needed(t_end, block, dt))
-    else:  # a fixed grid of whole blocks with dt <= the CFL step, ending at or after t_end
-        n_steps = block * math.ceil(math.ceil(steps) / block)
-        dt = t_end / n_steps
-        if default_end:  # the stopping bound falls inside the run, not on its last step
-            n_steps += block
-    return Plan(
-        scheme=chosen, reason=reason, nz=nz, n_steps=n_steps, dt=dt, record_every=record_every,
-        snapshot_times=snapshots, dtype=dtype, courant=courant, interface=interface,
-        t_end=t_end, stepping=stepping, block=block, sample_times=samples, adaptive=adaptive,
-        track_lowest=track_lowest,
-    )
+    return module.make_plan(scene, Settings(
+        scheme=chosen, reason=reason, nz=nz, courant=courant,
+        courant_given=given["courant"] is not None, stepping=stepping, dtype=dtype,
+        record_every=record_every, interface=interface, t_end=t_end, default_end=default_end,
+        snapshot_times=checked(snapshots), sample_times=checked(samples, "sample time"),
+        dt_max=dt_max, adaptive=adaptive, track_lowest=track_lowest))

@@ -15,6 +15,18 @@ def is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
+def if_concrete(name, value, *args, **kwargs):
+    """:func:`check_range` of a value that holds one; None (unchecked) for a tracer."""
+    if is_concrete(value):
+        return check_range(name, value, *args, **kwargs)
+    return None
+
+
+def degrees(angle):
+    """An angle [rad] in degrees, or the tracer itself."""
+    return math.degrees(float(angle)) if is_concrete(angle) else angle
+
+
 def check_range(name, value, low=-math.inf, high=math.inf, *, low_open=False, high_open=False,
                 unit=""):
     """Raise ValueError unless ``value`` is a finite number in the given interval."""

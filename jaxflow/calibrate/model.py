@@ -143,7 +143,7 @@ class Misfit:
         if not self.economical:  # the same steps, continued to the stopping bound, all recorded
             bound = timegrid.stopping_bound(planning)
             bound = 1.01 * bound if math.isfinite(bound) else MAX_TIME
-            block = timegrid.block_size(c.nz, 1)
+            block = projection.block_size(c.nz, 1)
             n = max(plan.n_steps, block * math.ceil(bound / plan.dt / block))
             plan = dataclasses.replace(plan, n_steps=n, t_end=max(plan.t_end, bound),
                                        record_every=1, block=block, stop_early=False,

@@ -4,13 +4,47 @@ that varies in time or depth) sampled on a plan's record times and grid."""
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
 
-from jaxflow import analytic
+from jaxflow import analytic, validation
 from jaxflow.observables import cell_centres, lowest_interface
 from jaxflow.solution import Solution
+from jaxflow.timegrid import Plan
+
+STEPPINGS = ("explicit",)  # none: no time steps; the common setting is accepted and ignored
+RECORDS = 1000  # samples of the exact b(t)
+
+
+def refusal(scene):
+    """Why the exact solution does not apply to ``scene`` (None if it does)."""
+    if not scene.rheology.inviscid:
+        return (f"scheme = 'analytic' needs an inviscid scene (nu = 0); got rheology "
+                f"'{scene.rheology.name}'")
+    return None
+
+
+def check_plan(scene, plan):
+    """Refuse a viscous scene on an analytic plan; a traced nu (an inviscid plan
+    differentiated with respect to nu) is let through."""
+    r = scene.rheology
+    nu = getattr(r, "nu", None)
+    if r.inviscid or (nu is not None and not validation.is_concrete(nu)):
+        return
+    shown = f"nu = {float(nu):g} m^2/s" if nu is not None else f"rheology '{r.name}'"
+    raise ValueError(f"plan.scheme = 'analytic' was made for an inviscid scene; this one has "
+                     f"{shown} (plan again with jaxflow.plan)")
+
+
+def make_plan(scene, s):
+    """RECORDS samples of b(t) on [0, t_end] (a multiple of record_every)."""
+    n_steps = s.record_every * math.ceil(RECORDS / s.record_every)
+    return Plan(scheme=s.scheme, reason=s.reason, nz=s.nz, n_steps=n_steps, dt=s.t_end / n_steps,
+                record_every=s.record_every, snapshot_times=s.snapshot_times, dtype=s.dtype,
+                courant=0.0, interface=s.interface, t_end=s.t_end, stepping=s.stepping,
+                block=s.record_every, sample_times=s.sample_times)
 
 
 @functools.partial(jax.jit, static_argnames="plan")

@@ -86,14 +86,66 @@ from jax.lax.linalg import tridiagonal_solve
 from jaxflow import validation
 from jaxflow.grid import Grid
 from jaxflow.observables import lowest_interface
-from jaxflow.rheology import ConstantViscosity
 from jaxflow.solution import Solution
+from jaxflow.timegrid import MAX_STEPS, Plan
+
+STEPPINGS = ("explicit",)
 
 #: Samples of [0, t_end] and of [0, h] on which the source is checked before a run (plus every
 #: breakpoint of a tabulated term): 2048 intervals put the sampled minimum of a smooth S within
 #: (t_end / 2048)^2 max|S''| / 8 of the true one.
 CHECK_TIMES = 2049
 CHECK_HEIGHTS = 65
+
+
+def refusal(scene):
+    """Why the scheme cannot run ``scene`` (None if it can), before planning: it needs a
+    constant viscosity nu > 0 and, for simple shear, a static layer (theta < delta)."""
+    if scene.rheology.inviscid:
+        return ("scheme = 'moving-interface' needs nu > 0; valid range nu in (0, inf) m^2/s "
+                "(use scheme 'analytic' for an inviscid scene)")
+    if not scene.rheology.uniform:
+        return (f"scheme = 'moving-interface' supports rheology 'constant' only; got "
+                f"'{scene.rheology.name}'")
+    if scene.constant_source and float(scene.source_term) <= 0.0:
+        return ("scheme = 'moving-interface' tracks a static layer, which needs theta < delta "
+                "(eq. 11); use scheme 'projection'")
+    return None
+
+
+def check_plan(scene, plan):
+    """Refuse a scene of the wrong kind for a moving-interface plan."""
+    if scene.rheology.inviscid:
+        raise ValueError("plan.scheme = 'moving-interface' cannot run an inviscid scene")
+    if not scene.rheology.uniform:
+        raise ValueError(f"plan.scheme = 'moving-interface' supports rheology 'constant' only; "
+                         f"got '{scene.rheology.name}'")
+
+
+def make_plan(scene, s):
+    """The scheme's :class:`~jaxflow.timegrid.Plan` from the common settings ``s``: steps of at
+    most dt_max (its first step, section 4.1), within a budget of steps.
+
+    The CFL-limited end of the run moves b by at most a fraction dY of h - b per step (eq. 25):
+    about nY ln(nY) / courant steps; twice that, plus the steps of dt_max, is the budget.
+    courant defaults to 0.9 whatever the preset (its presets are the projection scheme's).
+    """
+    courant = s.courant if s.courant_given else 0.9
+    dt_max = validation.check_range("dt_max", s.dt_max, 0.0, low_open=True, unit="s")
+    spare = math.ceil(2.0 * s.nz * math.log(s.nz) / courant) + 10_000
+    if spare >= MAX_STEPS:
+        raise ValueError(f"nz = {s.nz} needs a moving-interface step budget above {MAX_STEPS}; "
+                         "use fewer cells")
+    if s.t_end / dt_max + spare > MAX_STEPS:
+        raise ValueError(
+            f"dt_max = {dt_max:g} s with t_end = {s.t_end:g} s needs more than {MAX_STEPS} "
+            f"moving-interface steps; valid range dt_max >= "
+            f"{s.t_end / (MAX_STEPS - spare):.3g} s")
+    return Plan(
+        scheme=s.scheme, reason=s.reason, nz=s.nz, n_steps=math.ceil(s.t_end / dt_max) + spare,
+        dt=dt_max, record_every=1, snapshot_times=s.snapshot_times, dtype=s.dtype,
+        courant=courant, interface="tracked", t_end=s.t_end, sample_times=s.sample_times,
+    )
 
 
 def _profile_on_z(U, b, h, z):
@@ -268,7 +320,7 @@ def check_scene(scene, plan):
     if not all(validation.is_concrete(x) for x in leaves):
         raise ValueError("moving-interface scheme: the scene holds traced values (jit/grad/vmap); "
                          "the scheme is not differentiable: use scheme 'projection'")
-    if not isinstance(scene.rheology, ConstantViscosity):
+    if not scene.rheology.uniform:
         raise ValueError(f"moving-interface scheme: rheology '{scene.rheology.name}' is not "
                          "supported; it supports rheology 'constant' only")
     nu = float(scene.rheology.nu)

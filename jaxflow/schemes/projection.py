@@ -71,6 +71,7 @@ the tests and ``docs/validation.md``.
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -85,7 +86,78 @@ from jaxflow.observables import (
     resolved_curvature,
 )
 from jaxflow.solution import Solution
-from jaxflow.timegrid import BLOCK_CELLS, blocks_needed, time_step
+from jaxflow.timegrid import (
+    BLOCK_CELLS,
+    BLOCK_STEPS,
+    MAX_STEPS,
+    MIN_STEPS,
+    Plan,
+    blocks_needed,
+    time_step,
+)
+
+STEPPINGS = ("explicit", "implicit")
+
+
+def refusal(scene):
+    """Why the scheme cannot run ``scene`` (None if it can): it needs a viscosity."""
+    if scene.rheology.inviscid:
+        return ("scheme = 'projection' needs nu > 0; valid range nu in (0, inf) m^2/s (use "
+                "scheme 'analytic' for an inviscid scene)")
+    return None
+
+
+def check_plan(scene, plan):
+    """Refuse to run an inviscid scene on a projection plan."""
+    if scene.rheology.inviscid:
+        raise ValueError("plan.scheme = 'projection' cannot run an inviscid scene")
+
+
+def block_size(nz, record_every):
+    """Steps per block: about BLOCK_STEPS, a multiple of record_every, K nz <= BLOCK_CELLS."""
+    steps = max(1, min(BLOCK_STEPS, BLOCK_CELLS // nz))
+    return record_every * max(1, steps // record_every)
+
+
+def make_plan(scene, s):
+    """The projection scheme's :class:`~jaxflow.timegrid.Plan` from the common settings ``s``
+    (:class:`~jaxflow.timegrid.Settings`): whole blocks of steps reaching t_end, the CFL step of
+    eq. (30) fixed (or, adaptive, computed at run time; the plan then fixes the most blocks)."""
+    if s.stepping == "implicit" and not scene.rheology.uniform:
+        raise ValueError(f"stepping = 'implicit' supports rheology 'constant' only; got "
+                         f"'{scene.rheology.name}' (use stepping = 'explicit')")
+    nz, t_end, record_every = s.nz, s.t_end, s.record_every
+    # b at every step (track_lowest): the records are a thinning of it, any block size will do
+    block = block_size(nz, 1 if s.track_lowest else record_every)
+    nu_max = float(scene.rheology.viscosity_bound(scene))
+    dz = float(scene.h) / nz
+    if s.adaptive:
+        dt = float(time_step(scene, s.courant, t_end, nz))
+        steps = t_end / dt
+    else:
+        dt_cfl = s.courant * dz**2 / (2.0 * nu_max) if nu_max > 0 else math.inf
+        steps = max(t_end / dt_cfl, MIN_STEPS)
+    if steps / block + 1 > MAX_STEPS // block:
+        if block > MAX_STEPS // 2:
+            raise ValueError(f"record_every = {record_every} is larger than the run allows; valid "
+                             f"range 1 <= record_every <= {MAX_STEPS // 2}")
+        raise ValueError(
+            f"nu_max = {nu_max:g} m^2/s with nz = {nz} needs {steps:.3g} time steps (CFL "
+            f"condition, eq. 30) to reach t_end = {t_end:g} s; at most {MAX_STEPS} are allowed: "
+            "use fewer cells or a shorter run")
+    if s.adaptive:  # whole blocks past t_end at the planned step; each run takes its own
+        n_steps = block * int(blocks_needed(t_end, block, dt))
+    else:  # a fixed grid of whole blocks with dt <= the CFL step, ending at or after t_end
+        n_steps = block * math.ceil(math.ceil(steps) / block)
+        dt = t_end / n_steps
+        if s.default_end:  # the stopping bound falls inside the run, not on its last step
+            n_steps += block
+    return Plan(
+        scheme=s.scheme, reason=s.reason, nz=nz, n_steps=n_steps, dt=dt,
+        record_every=record_every, snapshot_times=s.snapshot_times, dtype=s.dtype,
+        courant=s.courant, interface=s.interface, t_end=t_end, stepping=s.stepping, block=block,
+        sample_times=s.sample_times, adaptive=s.adaptive, track_lowest=s.track_lowest,
+    )
 
 
 class Aux(NamedTuple):
