@@ -8,6 +8,9 @@ finite.
 
 from __future__ import annotations
 
+import dataclasses
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -185,3 +188,61 @@ def threshold_height(U, h, u_threshold):
     frac = jnp.clip((u_threshold - lo) / jnp.where(step > 0.0, step, 1.0), 0.0, 1.0)
     z = Zn[k - 1] + frac * (Zn[k] - Zn[k - 1])
     return jnp.where(jnp.any(above), z, h)
+
+
+# --- What the projection driver observes at given times ----------------------------------------
+
+
+class Block(NamedTuple):
+    """What a block of steps shows an observation: profiles U [m/s] of shape (n, nz) (after the
+    projection), the C0 of eq. (32) of each row [1/(m s)], shape (n,), and b [m] of each row when
+    the driver has it already (else None: reconstruct it with ``locate(U, C0)``)."""
+
+    U: object
+    C0: object
+    b: object
+    locate: object
+
+
+@dataclasses.dataclass(frozen=True)
+class AtTimes:
+    """A quantity wanted at given times [s], the driver's observation contract.
+
+    The driver finds, at run time, the two steps around each time, hands the observation their
+    profiles as a :class:`Block` (``of_block``), keeps what it returns, and interpolates it
+    linearly in time between the two steps. At t = 0 it hands the initial state (b = b0 exact).
+    Where a run skips its blocks after the stop it hands a layer at rest (U = 0, b = h). The
+    result, shape (len(times), ...), fills the ``Solution`` field ``field``, or
+    ``Solution.observed[field]`` for a field the Solution does not have. Adding an observable is
+    a subclass with ``of_block`` (pure ``jax.numpy``, row by row), passed in
+    ``jaxflow.plan(..., observe=(MyObservable(times, "name"),))``.
+    """
+
+    times: tuple
+    field: str
+
+    def of_block(self, block: Block):
+        raise NotImplementedError
+
+
+class Profiles(AtTimes):
+    """U(Z) at the times (``Solution.U``)."""
+
+    def of_block(self, block):
+        return block.U
+
+
+class Interface(AtTimes):
+    """b at the times, reconstructed by the plan's interface rule (``snapshot_b``,
+    ``sample_b``)."""
+
+    def of_block(self, block):
+        return block.b if block.b is not None else block.locate(block.U, block.C0)
+
+
+def requests(plan):
+    """What a plan asks the driver to observe: profiles and b at the snapshot times, b at the
+    sample times, then the plan's own ``observe``."""
+    return (Profiles(tuple(plan.snapshot_times), "U"),
+            Interface(tuple(plan.snapshot_times), "snapshot_b"),
+            Interface(tuple(plan.sample_times), "sample_b"), *plan.observe)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import jax
@@ -37,11 +36,6 @@ def simulate(scene, *, plan=None, **settings):
         validate(scene)
         timegrid.check_plan(scene, plan)
     solution = SOLVERS[plan.scheme](scene, plan)
-    if plan.sample_times and solution.sample_b is None:  # schemes that record b at every step
-        t, b = np.asarray(solution.t), np.asarray(solution.b)
-        solution = dataclasses.replace(
-            solution, sample_times=np.asarray(plan.sample_times),
-            sample_b=np.interp(plan.sample_times, t, b))
     _check_courant(solution)
     return solution
 

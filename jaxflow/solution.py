@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
+import jax.numpy as jnp
 import numpy as np
 
 from jaxflow._pytree import pytree_dataclass, static
@@ -31,7 +33,11 @@ class Solution:
     plan: the static settings (:class:`~jaxflow.timegrid.Plan`);
     sample_times [s], sample_b [m]: b at ``plan.sample_times`` (interface samples without
     profiles, as snapshot_b), None for schemes that do not take them; dt: the time step taken
-    [s] (projection: computed from the parameters evaluated; None otherwise).
+    [s] (projection: computed from the parameters evaluated; None otherwise);
+    observed: the results of the plan's own observations (``Plan.observe``,
+    :class:`~jaxflow.observables.AtTimes`), by field name.
+
+    Every scheme builds its solution with :meth:`build`.
     """
 
     t: object
@@ -48,6 +54,44 @@ class Solution:
     sample_times: object = None
     sample_b: object = None
     dt: object = None
+    observed: dict = dataclasses.field(default_factory=dict)
+
+    @classmethod
+    def build(cls, plan, *, t, b, t_stop, Z, U, courant, snapshot_b=None, sample_b=None,
+              lowest=None, dt=None, observed=None):
+        """The one place a Solution is made: what a scheme computed, and what follows from it.
+
+        Missing pieces are derived from the b(t) records, linearly in time: ``snapshot_b`` and
+        ``sample_b`` at the plan's times, and (t_c, b_min) = ``lowest`` by
+        :func:`~jaxflow.observables.lowest_interface`. Observations whose field the Solution
+        does not have go to ``observed``. numpy arrays in, numpy arrays out (the
+        moving-interface scheme); jax arrays otherwise.
+        """
+        from jaxflow.observables import lowest_interface
+
+        xp = np if isinstance(b, np.ndarray) else jnp
+        dtype = b.dtype
+
+        def at(times):
+            return xp.interp(xp.asarray(times, dtype=dtype), t, b)
+
+        if lowest is None:
+            lowest = lowest_interface(jnp.asarray(t), jnp.asarray(b))
+            lowest = tuple(xp.asarray(x) for x in lowest)
+        observed = dict(observed or {})
+        fields = {f.name for f in dataclasses.fields(cls)}
+        extra = {k: observed.pop(k) for k in list(observed) if k not in fields}
+        snapshot_b = observed.pop("snapshot_b", snapshot_b)
+        sample_b = observed.pop("sample_b", sample_b)
+        U = observed.pop("U", U)
+        return cls(
+            t=t, b=b, t_stop=t_stop, t_c=lowest[0], b_min=lowest[1], Z=Z,
+            snapshot_times=xp.asarray(plan.snapshot_times, dtype=dtype), U=U,
+            snapshot_b=at(plan.snapshot_times) if snapshot_b is None else snapshot_b,
+            courant=courant, plan=plan,
+            sample_times=xp.asarray(plan.sample_times, dtype=dtype),
+            sample_b=at(plan.sample_times) if sample_b is None else sample_b, dt=dt,
+            observed=extra)
 
     @property
     def scheme(self) -> str:

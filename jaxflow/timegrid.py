@@ -143,6 +143,9 @@ class Plan:
     (the calibration's plans, which do not observe it) reconstructs b only where it is recorded
     or observed, and t_c, b_min come from the records.
 
+    observe: further observations at given times (:class:`~jaxflow.observables.AtTimes`), whose
+    results the solution holds in ``observed`` (projection and analytic schemes).
+
     The run always reaches t_end (n_steps dt >= t_end, and every time up to t_end may be asked
     for).
     """
@@ -165,6 +168,7 @@ class Plan:
     adjoint: str = "reverse"
     adaptive: bool = False
     track_lowest: bool = True
+    observe: tuple = ()
 
     @property
     def n_records(self) -> int:
@@ -194,6 +198,7 @@ class Settings:
     dt_max: float
     adaptive: bool
     track_lowest: bool
+    observe: tuple
 
 
 def choose_scheme(scene, requested: str):
@@ -229,7 +234,7 @@ def check_plan(scene, plan):
 @x64
 def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapshots=None,
          courant=None, record_every=None, dtype=None, interface="continuous", dt_max=DT0,
-         stepping=None, samples=(), adaptive=False, track_lowest=True) -> Plan:
+         stepping=None, samples=(), adaptive=False, track_lowest=True, observe=()) -> Plan:
     """Fix the scheme, grid and time steps for a concrete, validated scene.
 
     preset: "fast", "default" or "fine" (:data:`PRESETS`): values of nz, courant, stepping, dtype
@@ -244,7 +249,8 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
     scheme, constant viscosity);
     dtype: "float64" or "float32"; interface: "continuous", "eq32" or "eq31";
     dt_max: largest time step of the moving-interface scheme [s] (its first step, section 4.1);
-    adaptive, track_lowest: see :class:`Plan` (projection scheme).
+    adaptive, track_lowest: see :class:`Plan` (projection scheme); observe: further
+    observations (:class:`~jaxflow.observables.AtTimes`), their times within [0, t_end].
 
     The settings every scheme shares are checked here; the chosen scheme then plans itself
     (``make_plan`` of its module in :mod:`jaxflow.schemes`).
@@ -291,9 +297,17 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
     def checked(times, name="snapshot time"):
         return tuple(validation.check_range(name, s, 0.0, t_end, unit="s") for s in times)
 
+    from jaxflow.observables import AtTimes
+
+    observe = tuple(observe)
+    for r in observe:
+        if not isinstance(r, AtTimes):
+            raise ValueError(f"observe: {r!r} is not an observation (jaxflow.observables.AtTimes)")
+    observe = tuple(dataclasses.replace(r, times=checked(r.times, f"{r.field} time"))
+                    for r in observe)
     return module.make_plan(scene, Settings(
         scheme=chosen, reason=reason, nz=nz, courant=courant,
         courant_given=given["courant"] is not None, stepping=stepping, dtype=dtype,
         record_every=record_every, interface=interface, t_end=t_end, default_end=default_end,
         snapshot_times=checked(snapshots), sample_times=checked(samples, "sample time"),
-        dt_max=dt_max, adaptive=adaptive, track_lowest=track_lowest))
+        dt_max=dt_max, adaptive=adaptive, track_lowest=track_lowest, observe=observe))

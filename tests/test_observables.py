@@ -98,3 +98,77 @@ def test_threshold_height_is_where_the_profile_reaches_the_threshold():
     assert float(observables.threshold_height(jnp.zeros(NZ), H, 0.01)) == H
     g = jax.grad(lambda a: observables.threshold_height(a * U, H, 0.01))(1.0)
     assert float(g) == pytest.approx(-0.01 / 70.0, rel=1e-9)  # d/da of 0.005 + 0.01/(70 a)
+
+
+# --- the driver's observation contract (observables.AtTimes) ------------------------------------
+
+
+class Discharge(observables.AtTimes):
+    """q = int_0^h U dZ [m^2/s], a new observable defined outside the package: one class."""
+
+    def of_block(self, block):
+        dz = H / block.U.shape[-1]
+        return jnp.sum(block.U, axis=-1) * dz
+
+
+TIMES = (0.0, 0.1, 0.3, 0.55)
+
+
+@pytest.mark.parametrize("kind", ["default", "calibration", "exact"])
+def test_a_new_observable_is_one_class(kind):
+    import jaxflow as jf
+
+    scene = jf.Scene.from_degrees(22.0)
+    settings = dict(nz=NZ, snapshots=TIMES, observe=(Discharge(TIMES, "q"),))
+    if kind == "calibration":  # b only where observed: the observation formed from stored rows
+        settings.update(track_lowest=False, record_every=4, adaptive=True)
+    if kind == "exact":
+        scene = scene.replace(rheology=jf.Inviscid())
+    sol = jf.simulate(scene, **settings)
+    q = np.asarray(sol.observed["q"])
+    # the same quantity from the profiles at the same times: both are linear in the two steps'
+    # profiles around each time, so they agree to round-off: a sum of 200 terms in another
+    # order, within 200 ulp (4.4e-14 relative)
+    expected = np.asarray(sol.U).sum(axis=1) * DZ
+    np.testing.assert_allclose(q, expected, rtol=4.4e-14, atol=0)
+    # momentum balance of the continuous model, d/dt int U dZ = -S (h - b) (eq. 3 integrated,
+    # no stress at the surface, none carried by the static layer): q(0.3) - q(0.1) against the
+    # trapezoid of -S (h - b) on the recorded b(t). The scheme's balance is off by where the
+    # projection acts near the interface, O(dZ): measured 5.7e-4 relative at nz = 200 (3.3e-3 at
+    # 100, 1.3e-4 at 400); 2e-3 leaves room for the trapezoid on records every 4 steps
+    t, b = np.asarray(sol.t), np.asarray(sol.b)
+    inner = t[(t > 0.1) & (t < 0.3)]
+    window = np.concatenate([[0.1], inner, [0.3]])  # the records, and b interpolated at the ends
+    S = float(scene.source_term)
+    change = np.trapezoid(-S * (H - np.interp(window, t, b)), window)
+    assert q[2] - q[1] == pytest.approx(change, rel=2e-3)
+
+
+def test_observations_are_differentiable():
+    import jaxflow as jf
+
+    scene = jf.Scene.from_degrees(22.0)
+    plan = jf.plan(scene, nz=50, observe=(Discharge((0.2,), "q"),))
+
+    def q(nu):
+        return jf.simulate(scene.replace(rheology=jf.ConstantViscosity(nu)), plan=plan).observed[
+            "q"][0]
+    nu, step = 5e-5, 1e-9
+    central = (q(nu + step) - q(nu - step)) / (2 * step)
+    # on a fixed grid q is smooth in nu between the kinks where a cell enters or leaves the
+    # projection (a step of 1e-7 already crosses one: 7e-4 off); with a step of 2e-5 nu the
+    # truncation is negligible and round-off is ~1e-16 q / step, 2e-11 relative: 1e-7 is safe
+    assert float(jax.jacfwd(q)(nu)) == pytest.approx(float(central), rel=1e-7)
+    assert float(jax.grad(q)(nu)) == pytest.approx(float(central), rel=1e-7)
+
+
+def test_a_plan_refuses_what_it_cannot_observe():
+    import jaxflow as jf
+
+    scene = jf.Scene.from_degrees(22.0)
+    with pytest.raises(ValueError, match="is not an observation"):
+        jf.plan(scene, observe=("q",))
+    with pytest.raises(ValueError, match=r"q time = 5 is out of range; valid range \[0, 1\] s"):
+        jf.plan(scene, t_end=1.0, observe=(Discharge((5.0,), "q"),))
+    with pytest.raises(ValueError, match="moving-interface scheme records profiles"):
+        jf.plan(scene, scheme="moving-interface", observe=(Discharge((0.1,), "q"),))

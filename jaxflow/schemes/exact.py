@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxflow import analytic, validation
-from jaxflow.observables import cell_centres, lowest_interface
+from jaxflow.observables import Block, cell_centres, requests
 from jaxflow.solution import Solution
 from jaxflow.timegrid import Plan
 
@@ -44,7 +44,7 @@ def make_plan(scene, s):
     return Plan(scheme=s.scheme, reason=s.reason, nz=s.nz, n_steps=n_steps, dt=s.t_end / n_steps,
                 record_every=s.record_every, snapshot_times=s.snapshot_times, dtype=s.dtype,
                 courant=0.0, interface=s.interface, t_end=s.t_end, stepping=s.stepping,
-                block=s.record_every, sample_times=s.sample_times)
+                block=s.record_every, sample_times=s.sample_times, observe=s.observe)
 
 
 @functools.partial(jax.jit, static_argnames="plan")
@@ -60,27 +60,20 @@ def solve(scene, plan):
     scene = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), scene)
     t = jnp.arange(plan.n_records + 1, dtype=dtype) * (plan.dt * plan.record_every)
     Z = cell_centres(scene.h, plan.nz, dtype)
-    ts = jnp.asarray(plan.snapshot_times, dtype=dtype)
     horizon = max(plan.t_end, plan.n_records * plan.dt * plan.record_every)
     t_stop = analytic.stopping_time(scene, horizon=horizon)
     t_stop = jnp.where(t_stop <= plan.t_end, t_stop, jnp.inf)
     b = analytic.interface(scene, t)
-    t_c, b_min = lowest_interface(t, b)  # b_min = 0 where a phase of S < 0 erodes the whole bed
-    samples = {}
-    if getattr(plan, "sample_times", ()):
-        sample_times = jnp.asarray(plan.sample_times, dtype=dtype)
-        samples = dict(sample_times=sample_times, sample_b=analytic.interface(scene, sample_times))
-    return Solution(
-        t=t,
-        b=b,
-        t_stop=t_stop,
-        t_c=t_c,
-        b_min=b_min,
-        Z=Z,
-        snapshot_times=ts,
-        U=analytic.velocity(scene, ts[:, None], Z[None, :]),
-        snapshot_b=analytic.interface(scene, ts),
-        courant=jnp.zeros((), dtype),
-        plan=plan,
-        **samples,
-    )
+
+    def exact_block(times):  # the exact state at the times, for the plan's observations
+        times = jnp.asarray(times, dtype=dtype)
+        if times.size == 0:
+            return Block(U=jnp.zeros((0, plan.nz), dtype), C0=times, b=times, locate=None)
+        U = analytic.velocity(scene, times[:, None], Z[None, :])
+        return Block(U=U, C0=jnp.ones_like(times), b=analytic.interface(scene, times),
+                     locate=None)
+
+    observed = {r.field: r.of_block(exact_block(r.times)) for r in requests(plan)}
+    # b_min = 0 where a phase of S < 0 erodes the whole bed
+    return Solution.build(plan, t=t, b=b, t_stop=t_stop, Z=Z, U=None,
+                          courant=jnp.zeros((), dtype), observed=observed)

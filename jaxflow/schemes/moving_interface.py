@@ -85,7 +85,6 @@ from jax.lax.linalg import tridiagonal_solve
 
 from jaxflow import validation
 from jaxflow.grid import Grid
-from jaxflow.observables import lowest_interface
 from jaxflow.solution import Solution
 from jaxflow.timegrid import MAX_STEPS, Plan
 
@@ -130,6 +129,9 @@ def make_plan(scene, s):
     about nY ln(nY) / courant steps; twice that, plus the steps of dt_max, is the budget.
     courant defaults to 0.9 whatever the preset (its presets are the projection scheme's).
     """
+    if s.observe:
+        raise ValueError("observe: the moving-interface scheme records profiles at the snapshot "
+                         "times only; use scheme 'projection' or 'analytic'")
     courant = s.courant if s.courant_given else 0.9
     dt_max = validation.check_range("dt_max", s.dt_max, 0.0, low_open=True, unit="s")
     spare = math.ceil(2.0 * s.nz * math.log(s.nz) / courant) + 10_000
@@ -361,11 +363,5 @@ def solve(scene, plan):
             f"moving-interface scheme: the step budget ({plan.n_steps} steps) ran out at "
             f"t = {float(t):.4g} s before t_end = {plan.t_end:.4g} s; use fewer cells (nz) or a "
             "shorter t_end")
-    t_rec, b_rec = ts[: n + 1], bs[: n + 1]
-    t_c, b_min = lowest_interface(jnp.asarray(t_rec), jnp.asarray(b_rec))
-    return Solution(
-        t=t_rec, b=b_rec, t_stop=np.asarray(t_stop), t_c=np.asarray(t_c),
-        b_min=np.asarray(b_min), Z=z, snapshot_times=np.asarray(plan.snapshot_times),
-        U=snaps, snapshot_b=np.interp(plan.snapshot_times, t_rec, b_rec),
-        courant=np.asarray(cfl_max), plan=plan,
-    )
+    return Solution.build(plan, t=ts[: n + 1], b=bs[: n + 1], t_stop=np.asarray(t_stop), Z=z,
+                          U=snaps, courant=np.asarray(cfl_max))

@@ -81,8 +81,10 @@ from jaxflow._pytree import along
 from jaxflow.grid import Grid
 from jaxflow.observables import (
     BATCHED_INTERFACES,
+    Block,
     locate_crossing,
     lowest_interface,
+    requests,
     resolved_curvature,
 )
 from jaxflow.solution import Solution
@@ -157,6 +159,7 @@ def make_plan(scene, s):
         record_every=record_every, snapshot_times=s.snapshot_times, dtype=s.dtype,
         courant=s.courant, interface=s.interface, t_end=t_end, stepping=s.stepping, block=block,
         sample_times=s.sample_times, adaptive=s.adaptive, track_lowest=s.track_lowest,
+        observe=s.observe,
     )
 
 
@@ -358,20 +361,25 @@ def _run(scene, tangents, plan):
     # blocks this evaluation needs (<= n_blocks)
     n_run = blocks_needed(plan.t_end, K, dt0) if plan.adaptive else float(n_blocks)
 
-    profile_times = jnp.asarray(plan.snapshot_times, dtype)
-    sample_times = jnp.asarray(tuple(plan.snapshot_times) + tuple(plan.sample_times), dtype)
-    need_p, lo_p = _needed_steps(profile_times, dt0, n_run * K)
-    need_b, lo_b = _needed_steps(sample_times, dt0, n_run * K)
-    # b at the sample times: from their rows stored and reconstructed once at the end while the
-    # rows take no more memory than a block's profiles; else reconstructed in the blocks that
-    # hold them (memory O(samples), not O(samples x nz))
-    store_rows = not plan.track_lowest and need_b.shape[0] * nz <= BLOCK_CELLS
+    # the observations (jaxflow.observables.AtTimes): the two steps around each of their times
+    obs = requests(plan)
+    obs_times = [jnp.asarray(r.times, dtype) for r in obs]
+    needs = [_needed_steps(times, dt0, n_run * K) for times in obs_times]
+    # an observation whose rows take no more memory than a block's profiles stores them (and
+    # their C0) and is formed once at the end; any other is formed in the blocks that hold its
+    # times (memory O(times), not O(times x nz)), from the block's b when it has one already
+    stored = [not plan.track_lowest and need.shape[0] * nz <= BLOCK_CELLS for need, _ in needs]
 
-    def no_samples(b):
-        """What a block without samples hands out (b = h after the stop either way)."""
-        R = need_b.shape[0]
-        return ((jnp.zeros((R, nz), dtype), jnp.ones(R, dtype)) if store_rows
-                else jnp.full(R, b, dtype))
+    def resting(b, m):
+        """A Block of m rows of a layer at rest with interface b (after the stop, b = h)."""
+        return Block(U=jnp.zeros((m, nz), dtype), C0=jnp.ones(m, dtype),
+                     b=jnp.full(m, b, dtype), locate=None)
+
+    def fills(b):
+        """What a block without observations hands out for each (b = h after the stop)."""
+        return tuple((jnp.zeros((need.shape[0], nz), dtype), jnp.ones(need.shape[0], dtype))
+                     if keep else r.of_block(resting(b, need.shape[0]))
+                     for r, (need, _), keep in zip(obs, needs, stored, strict=True))
 
     def masked(mask, new, old):
         """new where mask (along the leading axes of new), else old, leaf by leaf."""
@@ -405,8 +413,8 @@ def _run(scene, tangents, plan):
             return jnp.where(V[:1] > 0.0, V, 0.0), V
         return advance
 
-    def observe(state, V, scene, aux, i, pos_p, pos_b, holds):
-        """The block's stop, b records, samples and profiles, from its K profiles V before the
+    def observe(state, V, scene, aux, i, positions, holds):
+        """The block's stop, b records and observations, from its K profiles V before the
         projection (the profile after step k is max(V[k], 0))."""
         m0, t_stop, b_prev = state
         dt = aux.dt
@@ -421,17 +429,25 @@ def _run(scene, tangents, plan):
         U = jnp.maximum(V, 0.0)
         times = (i * K + jnp.arange(1, K + 1, dtype=dtype)) * dt
         C0 = curvature(scene, aux, b_prev, times)
+        b_all = None
         if plan.track_lowest:  # b at every step: the lowest interface whatever the cadence
             b_out = b_all = locate(U, C0, scene)
         else:
             rec = slice(every - 1, None, every)
             b_out = locate(U[rec], C0[rec], scene)
-            b_all = None if store_rows else jax.lax.cond(
-                holds, lambda U: locate(U, C0, scene), lambda U: jnp.zeros(K, dtype), U)
-        # samples: the rows and their C0 (reconstructed at the end), or b itself when storing
-        # the rows would take more memory than a block does
-        samples = (U[pos_b], C0[pos_b]) if store_rows else b_all[pos_b]
-        return ((jnp.maximum(jnp.max(V[-1]), 0.0), t_stop, b_out[-1]), (b_out, U[pos_p], samples))
+
+        def formed(U, C0):  # the observations formed in the block, at their positions in it
+            block = Block(U=U, C0=C0, b=b_all, locate=lambda U, C0: locate(U, C0, scene))
+            return tuple(r.of_block(block)[pos] for r, pos, keep
+                         in zip(obs, positions, stored, strict=True) if not keep)
+        inside = formed(U, C0) if b_all is not None else jax.lax.cond(
+            holds, formed, lambda U, C0: tuple(f for f, keep in zip(fills(b_out[-1]), stored,
+                                                                     strict=True) if not keep),
+            U, C0)
+        inside = iter(inside)
+        values = tuple((U[pos], C0[pos]) if keep else next(inside)
+                       for pos, keep in zip(positions, stored, strict=True))
+        return ((jnp.maximum(jnp.max(V[-1]), 0.0), t_stop, b_out[-1]), (b_out, values))
 
     def observe_end(state, U_end, scene, aux, i):
         """:func:`observe` for a block without a stop or an observation inside it: b at its end."""
@@ -440,17 +456,16 @@ def _run(scene, tangents, plan):
         C0 = curvature(scene, aux, b_prev, t[None])
         b = locate(U_end[None], C0, scene)
         moving = jnp.max(U_end) > 0.0
-        return ((jnp.max(U_end), jnp.where(moving, jnp.inf, t_stop), b[-1]),
-                (b, jnp.zeros((need_p.shape[0], nz), dtype), no_samples(b[-1])))
+        return ((jnp.max(U_end), jnp.where(moving, jnp.inf, t_stop), b[-1]), (b, fills(b[-1])))
 
     def tangents_of(dstate, *extra):
         return None if tangents is None else (dstate, *extra, dscene, daux)
 
-    def full_block(core, pos_p, pos_b, holds):
+    def full_block(core, positions, holds):
         X, state, dstate, i = core
         X_end, V = jax.lax.scan(body(i, scene, aux), X, jnp.arange(K, dtype=dtype))
         (state, out), dots = along(
-            lambda state, V, scene, aux: observe(state, V, scene, aux, i, pos_p, pos_b, holds),
+            lambda state, V, scene, aux: observe(state, V, scene, aux, i, positions, holds),
             (state, V[:, 0], scene, aux), tangents_of(dstate, jnp.moveaxis(V[:, 1:], 1, 0)))
         dstate, dout = (None, None) if dots is None else dots
         return (X_end, state, dstate, i + 1), (out, dout)
@@ -465,34 +480,28 @@ def _run(scene, tangents, plan):
         return (X_end, state, dstate, i + 1), (out, dout)
 
     @jax.checkpoint
-    def run_block(core, pos_p, pos_b, holds):
+    def run_block(core, positions, holds):
         """One block of K steps: the observables of every step are formed only where needed (b
         recorded within the block, an observation time, the stop). Otherwise the steps keep only
         the last profile; a block where the layer turns out to have stopped is run again in full."""
         if every < K or plan.track_lowest:
-            return full_block(core, pos_p, pos_b, holds)
+            return full_block(core, positions, holds)
         X, state, _, i = core
         X_end = jax.lax.cond(holds, lambda X: X, lambda X: jax.lax.scan(
             lambda X, k: (body(i, scene, aux)(X, k)[0], None), X,
             jnp.arange(K, dtype=dtype))[0], X)
         stopped = (state[0] > 0.0) & (jnp.max(X_end[0]) <= 0.0)
         return jax.lax.cond(holds | stopped,
-                            lambda core, X_end: full_block(core, pos_p, pos_b, holds),
+                            lambda core, X_end: full_block(core, positions, holds),
                             quiet_block, core, X_end)
 
-    def skip_block(core, pos_p, pos_b, holds):
+    def skip_block(core, positions, holds):
         """A block after the stop (S >= 0 from now on, so U = 0 stays 0 and b = h) or past the
         end this evaluation needs: nothing computed, b held."""
         X, state, dstate, i = core
         b, db = held(state, dstate)
-        out = (jnp.full(per_block, b, dtype), jnp.zeros((need_p.shape[0], nz), dtype),
-               no_samples(b))
-        P = X.shape[0] - 1
-        dout = None if tangents is None else (
-            jnp.broadcast_to(db[:, None], (P, per_block)),
-            jnp.zeros((P, *out[1].shape), dtype),
-            jax.tree_util.tree_map(lambda x: jnp.zeros((P, *x.shape), dtype), out[2])
-            if store_rows else jnp.broadcast_to(db[:, None], (P, need_b.shape[0])))
+        out, dout = along(lambda b: (jnp.full(per_block, b, dtype), fills(b)), (b,),
+                          None if tangents is None else (db,))
         return (X, state, dstate, i + 1), (out, dout)
 
     def held(state, dstate):
@@ -510,24 +519,25 @@ def _run(scene, tangents, plan):
     def block(carry, _, skipping=True):
         core, bufs, dbufs = carry
         i = core[3]
-        pos_p, pos_b = need_p - 1 - (i * K).astype(jnp.int32), need_b - 1 - (i * K).astype(
-            jnp.int32)
-        in_p = (need_p >= 1) & (pos_p >= 0) & (pos_p < K)
-        in_b = (need_b >= 1) & (pos_b >= 0) & (pos_b < K)
-        pos_p, pos_b = jnp.clip(pos_p, 0, K - 1), jnp.clip(pos_b, 0, K - 1)
-        holds = jnp.any(in_b)  # profile times are sample times too
+        positions, inside = [], []
+        for need, _ in needs:
+            pos = need - 1 - (i * K).astype(jnp.int32)
+            inside.append((need >= 1) & (pos >= 0) & (pos < K))
+            positions.append(jnp.clip(pos, 0, K - 1))
+        holds = jnp.any(jnp.concatenate([jnp.zeros(1, bool), *inside]))
         if skipping:
-            core, (out, dout) = jax.lax.cond(done(core), skip_block, run_block, core, pos_p,
-                                             pos_b, holds)
+            core, (out, dout) = jax.lax.cond(done(core), skip_block, run_block, core, positions,
+                                             holds)
         else:
-            core, (out, dout) = run_block(core, pos_p, pos_b, holds)
-        b, rows, samples = out
+            core, (out, dout) = run_block(core, positions, holds)
+        b, values = out
 
         def write(bufs, dbufs):  # outside the conditionals, so that buffers update in place
-            bufs = (masked(in_p, rows, bufs[0]), masked(in_b, samples, bufs[1]))
+            bufs = tuple(masked(m, v, buf) for m, v, buf in zip(inside, values, bufs,
+                                                                strict=True))
             if dout is not None:
-                dbufs = (masked(in_p[None], dout[1], dbufs[0]),
-                         masked(in_b[None], dout[2], dbufs[1]))
+                dbufs = tuple(masked(m[None], v, buf) for m, v, buf in zip(inside, dout[1], dbufs,
+                                                                            strict=True))
             return bufs, dbufs
         bufs, dbufs = jax.lax.cond(holds, write, lambda *b: b, bufs, dbufs)
         return (core, bufs, dbufs), (b, None if dout is None else dout[0])
@@ -537,12 +547,10 @@ def _run(scene, tangents, plan):
         # A flowing layer thinner than half a cell leaves every sampled U^0 at 0: at rest from
         # t = 0 (until S turns negative, if it does).
         at_rest = (jnp.max(U0) <= 0.0) & (scene.source_at(0.0, scene.h) > 0.0)
-        rows = jnp.where((need_p == 0)[:, None], U0[None], 0.0)
-        # rows never written are after the stop: U = 0 (b = h); U^0 is not needed (b0 is exact)
-        samples = (no_samples(scene.h) if store_rows
-                   else jnp.where(need_b == 0, scene.b0, scene.h))
-        return U0, (jnp.max(U0), jnp.where(at_rest, 0.0, jnp.inf).astype(dtype), scene.b0), (
-            rows, samples)
+        # entries never written are after the stop: U = 0, b = h; those at t = 0 are set at
+        # the end, from the initial state (b0 exact)
+        return U0, (jnp.max(U0), jnp.where(at_rest, 0.0, jnp.inf).astype(dtype), scene.b0), fills(
+            scene.h)
 
     (U0, state, bufs), dots = along(start, (scene, aux), None if tangents is None else (
         dscene, daux))
@@ -557,7 +565,6 @@ def _run(scene, tangents, plan):
                                                               n_blocks, per_block, dtype)
 
     def finish(t_stop, bufs, b, scene, aux):
-        rows, samples = bufs
         dt = aux.dt
         b = jnp.concatenate([scene.b0[None], b.reshape(-1)])  # the initial interface is exact
         if plan.track_lowest:  # b of every step: the lowest of them, then the records
@@ -566,18 +573,22 @@ def _run(scene, tangents, plan):
         t = jnp.arange(plan.n_records + 1, dtype=dtype) * (dt * every)
         if not plan.track_lowest:
             t_c, b_min = lowest_interface(t, b)
-        w_p = jnp.clip(profile_times / dt - lo_p, 0.0, 1.0)
-        w_b = jnp.clip(sample_times / dt - lo_b, 0.0, 1.0)
-        n_p, n_b = lo_p.shape[0], lo_b.shape[0]
-        if store_rows:  # the initial interface is exact
-            samples = jnp.where(need_b == 0, scene.b0, locate(*samples, scene))
-        b_at = (1.0 - w_b) * samples[:n_b] + w_b * samples[n_b:]
-        return Solution(
-            t=t, b=b, t_stop=t_stop, t_c=t_c, b_min=b_min, Z=aux.Z,
-            snapshot_times=profile_times,
-            U=(1.0 - w_p[:, None]) * rows[:n_p] + w_p[:, None] * rows[n_p:],
-            snapshot_b=b_at[:n_p],
-            courant=2.0 * scene.rheology.viscosity_bound(scene) * dt / aux.dz**2, plan=plan,
-            sample_times=sample_times[n_p:], sample_b=b_at[n_p:], dt=dt)
+        initial = Block(U=scene.initial_velocity(aux.Z)[None], C0=jnp.ones(1, dtype),
+                        b=scene.b0[None], locate=None)  # the initial interface is exact
+        observed = {}
+        for r, times, (need, lo), keep, buf in zip(obs, obs_times, needs, stored, bufs,
+                                                    strict=True):
+            if keep:
+                U, C0 = buf
+                buf = r.of_block(Block(U=U, C0=C0, b=None,
+                                       locate=lambda U, C0: locate(U, C0, scene)))
+            v = masked(need == 0, jnp.broadcast_to(r.of_block(initial), buf.shape), buf)
+            w = jnp.clip(times / dt - lo, 0.0, 1.0).reshape((-1,) + (1,) * (v.ndim - 1))
+            n = lo.shape[0]
+            observed[r.field] = (1.0 - w) * v[:n] + w * v[n:]
+        return Solution.build(
+            plan, t=t, b=b, t_stop=t_stop, Z=aux.Z, U=None, lowest=(t_c, b_min),
+            courant=2.0 * scene.rheology.viscosity_bound(scene) * dt / aux.dz**2, dt=dt,
+            observed=observed)
     return along(finish, (state[1], bufs, b, scene, aux), None if tangents is None else (
         dstate[1], dbufs, jnp.moveaxis(db, 1, 0), dscene, daux))
