@@ -319,6 +319,8 @@ def run_calibrate(args, log):
     if args.plot_only and args.resume:
         raise ValueError("--plot-only redraws the plot of a finished record; it takes no --resume")
     campaign = load_campaign(args.campaign)
+    for note in campaign.dataset.notes:  # what the loader fixed up in the data files
+        warn(note)
     stem = os.path.splitext(os.path.basename(args.campaign))[0]
     json_path = args.json if args.json is not None else os.path.join("results", f"{stem}.json")
     plot_path = (args.plot if args.plot is not None

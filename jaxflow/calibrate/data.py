@@ -1,7 +1,11 @@
 """Data sets: a folder with ``manifest.toml`` and two-column CSV files (see data/README.md).
 
-Loading checks everything a digitiser or a typo can get wrong (missing file, header, units out of
-any physical range, non-monotonic times or depths, NaN) and names the file and line.
+Loading checks everything a digitiser or a typo can get wrong (missing file, header, values out
+of any physical range, NaN) and names the file and line. The curve files may come as a digitiser
+writes them (:mod:`jaxflow.calibrate.curves`: WebPlotDigitizer exports, other delimiters and
+units, points unsorted, doubled or a little past an edge); what was fixed up on the way is kept,
+one line per fix-up naming the file, in ``Dataset.notes``, which ``jaxflow calibrate`` prints as
+warnings.
 """
 
 from __future__ import annotations
@@ -13,6 +17,14 @@ import re
 
 import numpy as np
 
+from jaxflow.calibrate.curves import (
+    EXCERPT,
+    FILE_KEYS,
+    MAX_SPEED,
+    MAX_TIME,
+    curve_format,
+    read_curve,
+)
 from jaxflow.calibrate.tomlcheck import SHOWN, Located, read_text, show, show_path
 from jaxflow.sources import OPTIONAL_TERMS
 
@@ -20,14 +32,11 @@ SOURCE_PARAMETERS = {p.name: p for term in OPTIONAL_TERMS for p in term.paramete
 SCENE_KEYS = ("h", "b0", "initial_profile", "alpha1", "alpha2", "beta", "alpha3", "g",
               "delta_deg", "nu", "mu2_deg", "I0", "d", "phi", *SOURCE_PARAMETERS)
 PROFILES = ("linear", "exponential", "bagnold")
-MAX_TIME = 1000.0  # s: anything later is taken for a unit error
-MAX_SPEED = 50.0  # m/s: likewise
 DEFAULT_H, DEFAULT_B0 = 0.02, 0.005  # m: the scene defaults of calibrate.model.DEFAULTS
 # A sigma below this fraction of its quantity's range (h, MAX_SPEED, MAX_TIME) weighs a residual
 # by more than 1e24: the misfit of a few thousand such residuals still fits a float64, smaller
 # ones overflow it (sigma = 1e-300 gave an infinite misfit and NaN parameters)
 SIGMA_FLOOR = 1e-12
-EXCERPT = 30  # characters of a data file quoted in a message: enough to see a wrong header
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,6 +81,9 @@ class Dataset:
     stopping_time: tuple
     facts: tuple
     path: str
+    #: what loading fixed up in the curve files (sorted, averaged, clipped, converted, another
+    #: delimiter), one line each naming the file; empty for files that needed nothing
+    notes: tuple = ()
 
     @property
     def slopes(self):
@@ -95,7 +107,9 @@ class Dataset:
 def read_two_columns(path, header, ranges):
     """Rows of a CSV with the given two-name header; ``ranges`` = ((lo, hi), (lo, hi)).
 
-    Blank lines and lines starting with # are skipped. Each value must be finite and in range.
+    Blank lines and lines starting with # are skipped. Each value must be finite and in range,
+    and the first column must increase. The strict reader of ``jaxflow simulate --source-file``;
+    a data set's curves are read by :func:`jaxflow.calibrate.curves.read_curve`.
     """
     path = pathlib.Path(path)
     name_ = show_path(path)
@@ -217,30 +231,36 @@ def load_dataset(folder) -> Dataset:
                           f"{show(item)}")
         return items
 
-    interface, velocity, stops = [], [], []
+    interface, velocity, stops, notes = [], [], [], []
     for k, item in enumerate(entries("interface")):
         at = _nth_table_line(toml, "interface", k)
-        toml.check_keys(item, ("theta_deg", "file", "sigma", "threshold"), "[[interface]]", at)
+        toml.check_keys(item, ("theta_deg", "file", "sigma", "threshold", *FILE_KEYS),
+                        "[[interface]]", at)
         theta = toml.number(item, "theta_deg", "[[interface]]", 0.0, 90.0, low_open=True,
                             high_open=True, after=at)
         sigma = toml.number(item, "sigma", "[[interface]]", 0.0, h, low_open=True, after=at)
         _check_sigma(toml, sigma, "[[interface]]", h, "m", at)
         threshold = toml.number(item, "threshold", "[[interface]]", 0.0, MAX_SPEED,
                                 required=False, low_open=True, after=at)
-        t, b = read_two_columns(_file(toml, folder, item, "interface", at), ("t", "b"),
-                                ((0.0, MAX_TIME), (0.0, h)))
+        fmt = curve_format(toml, item, "interface", at)
+        curve = read_curve(_file(toml, folder, item, "interface", at), fmt, h)
+        t, b = curve.x, curve.y
+        notes += curve.notes
         interface.append(InterfaceObservation(theta, t, b, sigma, threshold, item["file"]))
     for k, item in enumerate(entries("velocity")):
         at = _nth_table_line(toml, "velocity", k)
-        toml.check_keys(item, ("theta_deg", "time", "file", "sigma"), "[[velocity]]", at)
+        toml.check_keys(item, ("theta_deg", "time", "file", "sigma", *FILE_KEYS),
+                        "[[velocity]]", at)
         theta = toml.number(item, "theta_deg", "[[velocity]]", 0.0, 90.0, low_open=True,
                             high_open=True, after=at)
         time = toml.number(item, "time", "[[velocity]]", 0.0, MAX_TIME, after=at)
         sigma = toml.number(item, "sigma", "[[velocity]]", 0.0, MAX_SPEED, low_open=True,
                             after=at)
         _check_sigma(toml, sigma, "[[velocity]]", MAX_SPEED, "m/s", at)
-        Z, U = read_two_columns(_file(toml, folder, item, "velocity", at), ("Z", "U"),
-                                ((0.0, h), (-MAX_SPEED, MAX_SPEED)))
+        fmt = curve_format(toml, item, "velocity", at)
+        curve = read_curve(_file(toml, folder, item, "velocity", at), fmt, h)
+        Z, U = curve.x, curve.y
+        notes += curve.notes
         velocity.append(VelocityObservation(theta, time, Z, U, sigma, item["file"]))
     for k, item in enumerate(entries("stopping_time")):
         at = _nth_table_line(toml, "stopping_time", k)
@@ -263,7 +283,8 @@ def load_dataset(folder) -> Dataset:
                   "[[stopping_time]] observation")
     return Dataset(name=head["name"], source=head["source"], synthetic=head["synthetic"],
                    scene=scene, interface=tuple(interface), velocity=tuple(velocity),
-                   stopping_time=tuple(stops), facts=facts, path=str(folder))
+                   stopping_time=tuple(stops), facts=facts, path=str(folder),
+                   notes=tuple(notes))
 
 
 def _check_sigma(toml, sigma, context, scale, unit, at):
