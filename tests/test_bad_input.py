@@ -1,7 +1,7 @@
 """Bad data sets and campaigns (issue 7): each gives one line naming the file and the line.
 
-tests/test_calibration.py already covers a CSV without header, a decreasing time, NaN, a value
-out of range, a short row, an empty CSV, a missing CSV, a typo in [[interface]] and [campaign], a
+tests/test_calibration.py already covers a wrong header, NaN, a value out of range, a short row,
+an empty CSV, a missing CSV, a typo in [[interface]] and [campaign], a
 parameter free and fixed, an initial value outside its bounds, a delta bound below the steepest
 slope and a parameter of the wrong rheology. The cases here are the others, and they also check
 the line number.
@@ -125,13 +125,15 @@ def test_a_spreadsheet_byte_order_mark_is_accepted(tmp_path):
 @pytest.mark.parametrize("name, csv, line, fragment", [
     ("b.csv", "time,b\n0.1,0.004\n", 1, "header must be 't,b', found 'time,b'"),
     ("u.csv", "t,b\n0.006,0.01\n", 1, "header must be 'Z,U', found 't,b'"),
-    ("b.csv", "# digitised\nt,b\n0.1,0.004\n0.1,0.005\n", 4, "t = 0.1 does not increase "
-                                                               "(previous 0.1)"),
-    ("u.csv", "Z,U\n0.01,0.1\n0.006,0.2\n", 3, "Z = 0.006 does not increase (previous 0.01)"),
+    # unsorted and repeated times are fixed up now (tests/test_wpd.py); an early time is not
+    ("b.csv", "# digitised\nt,b\n-0.1,0.004\n0.1,0.005\n", 3, "t = -0.1 s is outside the "
+                                                              "valid range [0, 1000] s"),
+    ("u.csv", "Z,U\n0.01,0.1\n0.006,0.2\n0.004;0.1\n", 4, "expected 2 values, found 1"),
     ("u.csv", "Z,U\n0.006,fast\n", 2, "U = 'fast' is not a number"),
     ("u.csv", "Z,U\n0.006,inf\n", 2, "U = inf is not finite; valid range [-50, 50]"),
-    ("u.csv", "Z,U\n0.006,0.01\n5,0.02\n", 3, "Z = 5 is outside [0, 0.02] (check the units"),
-    ("b.csv", "t,b\r\n0.1,0.004\r\n\r\n0.3,1.0\r\n", 4, "b = 1 is outside [0, 0.02]"),
+    ("u.csv", "Z,U\n0.006,0.01\n5,0.02\n", 3, "Z = 5 m is outside the valid range [0, 0.02] m"),
+    ("b.csv", "t,b\r\n0.1,0.004\r\n\r\n0.3,1.0\r\n", 4, "b = 1 m is outside the valid range "
+                                                         "[0, 0.02] m"),
 ])
 def test_csv_errors_name_the_file_line_and_value(tmp_path, name, csv, line, fragment):
     folder = write_set(tmp_path / "set", files={name: csv})

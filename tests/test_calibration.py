@@ -41,10 +41,11 @@ sigma = 1e-4
 @pytest.mark.parametrize("csv, fragment", [
     ("t,b\n0.1,0.004\n0.2,0.005\n", None),
     ("# exported\nt, b\n0.1,0.004\n", None),
-    ("0.1,0.004\n0.2,0.005\n", "b.csv:1: header must be 't,b'"),
-    ("t,b\n0.2,0.004\n0.1,0.005\n", "b.csv:3: t = 0.1 does not increase"),
+    ("0.1,0.004\n0.2,0.005\n", None),  # no header: the columns are t,b (issue 14)
+    ("t,b\n0.2,0.004\n0.1,0.005\n", None),  # sorted, and said so (tests/test_wpd.py)
+    ("time,b\n0.1,0.004\n", "b.csv:1: header must be 't,b', found 'time,b'"),
     ("t,b\n0.1,nan\n", "b.csv:2: b = nan is not finite"),
-    ("t,b\n0.1,4.0\n", "b.csv:2: b = 4 is outside [0, 0.02] (check the units"),
+    ("t,b\n0.1,4.0\n", "b.csv:2: b = 4 m is outside the valid range [0, 0.02] m"),
     ("t,b\n0.1\n", "b.csv:2: expected 2 values, found 1"),
     ("t,b\n", "b.csv: no data rows"),
 ])

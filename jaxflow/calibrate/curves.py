@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import decimal
 import difflib
 import math
 import pathlib
@@ -36,10 +37,11 @@ EXCERPT = 30  # characters of a data file quoted in a message: enough to see a w
 COLUMNS = {"interface": ("t", "b"), "velocity": ("Z", "U")}
 FORMATS = ("csv", "wpd")
 KIND_OF = {"t": "time", "b": "length", "Z": "length", "U": "speed"}
-#: How many of each unit make the SI unit (the first): a value is converted as v / per, which
-#: is correctly rounded (4.5 mm is 0.0045 m exactly as typed, not 0.0045000000000000005).
-UNITS = {"time": {"s": 1.0, "ms": 1e3}, "length": {"m": 1.0, "cm": 1e2, "mm": 1e3},
-         "speed": {"m/s": 1.0, "cm/s": 1e2, "mm/s": 1e3}}
+#: The power of ten of each unit in the SI unit (the first): 10^k of the unit make one SI unit.
+#: A value is converted on its decimal text, one rounding from the digits typed to the double
+#: (0.45 cm is the double nearest 0.0045 m; 0.45 / 100 in floats is 0.0045000000000000005).
+UNITS = {"time": {"s": 0, "ms": 3}, "length": {"m": 0, "cm": 2, "mm": 3},
+         "speed": {"m/s": 0, "cm/s": 2, "mm/s": 3}}
 SI = {kind: next(iter(table)) for kind, table in UNITS.items()}
 #: Manifest keys of an [[interface]] or [[velocity]] entry that describe its file.
 FILE_KEYS = ("format", "dataset", "columns", "units")
@@ -308,12 +310,14 @@ def _numbers(points, columns, fmt, h, name, decimal_comma):
     lines = np.array([p[0] for p in points], dtype=int)
     values = {}
     for j, q in enumerate(columns):
-        per = UNITS[KIND_OF[q]][fmt.unit(q)]
+        k = UNITS[KIND_OF[q]][fmt.unit(q)]
+        per = 10.0**k
         out = np.empty(len(points))
         for i, p in enumerate(points):
             cell = p[1 + j]
+            text = cell.replace(",", ".") if decimal_comma else cell
             try:
-                v = float(cell.replace(",", ".") if decimal_comma else cell)
+                v = float(text)
             except ValueError:
                 raise ValueError(f"{name}:{p[0]}: {q} = {show(cell, EXCERPT)} is not a "
                                  "number") from None
@@ -321,7 +325,7 @@ def _numbers(points, columns, fmt, h, name, decimal_comma):
                 lo, hi = _valid_range(q, h)
                 raise ValueError(f"{name}:{p[0]}: {q} = {_cut(cell)} is not finite; valid range "
                                  f"[{lo * per:g}, {hi * per:g}] {fmt.unit(q)}")
-            out[i] = v if per == 1.0 else v / per  # an SI file keeps its floats exactly
+            out[i] = v if k == 0 else float(decimal.Decimal(text).scaleb(-k))
         values[q] = out
     return lines, values
 
@@ -346,7 +350,7 @@ def _check_range(q, v, lines, fmt, h, name, where):
     time; U and late times have no physical edge to snap to, only a plausible range.
     """
     unit = fmt.unit(q)
-    per = UNITS[KIND_OF[q]][unit]
+    per = 10.0**UNITS[KIND_OF[q]][unit]
     lo, hi = _valid_range(q, h)
     if KIND_OF[q] == "length":
         slack_lo = slack_hi = OVERSHOOT * h
@@ -384,7 +388,7 @@ def _sorted_and_merged(x, y, lines, fmt, where, notes):
     """Sort by x (stable) and average the y of equal x, noting both."""
     x_name, y_name = COLUMNS[fmt.kind]
     ux, uy = fmt.unit(x_name), fmt.unit(y_name)
-    px, py = (UNITS[KIND_OF[q]][fmt.unit(q)] for q in (x_name, y_name))
+    px, py = (10.0**UNITS[KIND_OF[q]][fmt.unit(q)] for q in (x_name, y_name))
     back = np.flatnonzero(np.diff(x) < 0)
     if back.size:
         i = back[0] + 1
