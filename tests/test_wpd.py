@@ -119,6 +119,14 @@ def test_all_datasets_export_picks_each_dataset_ragged_rows_and_all(tmp_path):
         "to SI" for name in ("t = 0.16 s", "t = 0.39 s"))
 
 
+def test_datasets_named_by_numbers_are_still_an_all_datasets_export(tmp_path):
+    # "19,,24," is a row of numbers too: the X,Y row below it says which layout this is
+    text = "19,,24,\nX,Y,X,Y\n0.1,4.0,0.1,3.0\n0.2,4.5,,\n"
+    d = load(tmp_path, INTERFACE + 'format = "wpd"\ndataset = "24"\nunits = { b = "mm" }\n',
+             {"b.csv": text})
+    assert d.interface[0].b.tolist() == [0.003]
+
+
 def test_one_dataset_in_an_all_datasets_export_needs_no_name(tmp_path):
     text = "Default Dataset,\nX,Y\n0.1,4.0\n0.2,4.5\n"
     d = load(tmp_path, INTERFACE + 'format = "wpd"\nunits = { b = "mm" }\n', {"b.csv": text})
@@ -192,9 +200,9 @@ def test_beyond_2_percent_is_an_error_naming_line_value_and_range(tmp_path, entr
 @pytest.mark.parametrize("dataset, fragment", [
     (None, "u.csv:1: 2 datasets in this export ('t = 0.16 s', 't = 0.39 s'); pick one with "
            'dataset = "NAME" in the manifest'),
-    ("t = 0.93 s", "u.csv:1: dataset = 't = 0.93 s' is not in this export; did you mean "
-                   "'t = 0.39 s'? Its datasets: 't = 0.16 s', 't = 0.39 s'"),
-    ("late", "u.csv:1: dataset = 'late' is not in this export Its datasets: 't = 0.16 s', "
+    ("t = 0.93 s", "u.csv:1: dataset = 't = 0.93 s' is not in this export; its datasets: "
+                   "'t = 0.16 s', 't = 0.39 s'; did you mean 't = 0.39 s'?"),
+    ("late", "u.csv:1: dataset = 'late' is not in this export; its datasets: 't = 0.16 s', "
              "'t = 0.39 s'"),
 ])
 def test_dataset_selection_errors_list_the_datasets(tmp_path, dataset, fragment):
@@ -260,6 +268,7 @@ def test_speed_units(tmp_path, speed, k):
     ('units = { U = "cm/s" }', "units key 'U' in [[interface]] is not a column of interface "
                                "data; valid keys: t, b"),
     ('units = "mm"', "units = 'mm' in [[interface]] must be a table"),
+    ('units = { b = ["mm"] }', "units.b = ['mm'] in [[interface]] is not a length unit"),
     ('columns = ["t", "Z"]', "columns = ['t', 'Z'] in [[interface]]: 'Z' is not a column of "
                              "interface data; valid names: t, b"),
     ('columns = ["b", "b"]', "columns = ['b', 'b'] in [[interface]] must name t and b once each"),

@@ -46,6 +46,8 @@ SI = {kind: next(iter(table)) for kind, table in UNITS.items()}
 #: Manifest keys of an [[interface]] or [[velocity]] entry that describe its file.
 FILE_KEYS = ("format", "dataset", "columns", "units")
 DELIMITERS = {"\t": "tabs", ";": "semicolons", ",": "commas"}
+# a power-of-ten shift of a decimal is exact with enough digits: the one rounding is to the float
+_EXACT = decimal.Context(prec=decimal.MAX_PREC, Emax=decimal.MAX_EMAX, Emin=decimal.MIN_EMIN)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,7 +117,7 @@ def curve_format(toml, item, kind, at=0) -> CurveFormat:
                       f"{kind} data" + (f"; did you mean '{hint[0]}'?" if hint
                                         else f"; valid keys: {', '.join(valid)}"), at)
         choices = UNITS[KIND_OF[quantity]]
-        if unit not in choices:
+        if not isinstance(unit, str) or unit not in choices:
             toml.fail("units", f"units.{quantity} = {show(unit)} in {context} is not a "
                       f"{KIND_OF[quantity]} unit; valid: {', '.join(choices)}", at)
         if unit != SI[KIND_OF[quantity]]:
@@ -180,7 +182,7 @@ def _delimiter(lines):
 
 def _cells(line, delimiter, name, number):
     if delimiter is None:
-        return [c for c in line.split()]
+        return line.split()
     try:
         row = next(csv.reader([line], delimiter=delimiter, skipinitialspace=True))
     except csv.Error as err:
@@ -188,9 +190,10 @@ def _cells(line, delimiter, name, number):
     return [c.strip() for c in row]
 
 
-def _is_number(cell, decimal_comma=True):
+def _is_number(cell):
+    """Whether a cell reads as a number (with a decimal comma or point): a header has none."""
     try:
-        float(cell.replace(",", ".") if decimal_comma else cell)
+        float(cell.replace(",", "."))
     except ValueError:
         return False
     return True
@@ -231,7 +234,9 @@ def _wpd_points(table, fmt, name):
     followed by an empty cell, a row X,Y,X,Y,..., then ragged rows)."""
     columns = fmt.columns or COLUMNS[fmt.kind]
     number, first, _ = table[0]
-    if all(_is_number(c) or not c for c in first):
+    # the X,Y row tells the layouts apart: dataset names may be numbers ("22,,24,")
+    labelled = len(table) > 1 and _xy_labels(table[1][1]) is not None
+    if not labelled and all(_is_number(c) or not c for c in first):
         if fmt.dataset is not None:
             raise ValueError(f"{name}:{number}: dataset = {show(fmt.dataset)} is given but this "
                              "is a single-dataset WebPlotDigitizer export (no header rows); "
@@ -271,12 +276,8 @@ def _pick_dataset(table, fmt, name):
                          "WebPlotDigitizer all-datasets export has a second header row X,Y,...: "
                          "there is none")
     n2, labels, raw2 = table[1]
-    while labels and not labels[-1]:
-        labels = labels[:-1]
-    pairs = len(labels) // 2
-    if not labels or len(labels) % 2 or any(
-            (labels[2 * i].upper(), labels[2 * i + 1].upper()) != ("X", "Y")
-            for i in range(pairs)):
+    pairs = _xy_labels(labels)
+    if pairs is None:
         raise ValueError(f"{name}:{n2}: expected 'X,Y' for each dataset of a WebPlotDigitizer "
                          f"all-datasets export (an XY plot), found {show(raw2, EXCERPT)}")
     cells = list(first)
@@ -296,13 +297,24 @@ def _pick_dataset(table, fmt, name):
     found = [i for i, n in enumerate(names) if n == fmt.dataset]
     if not found:
         hint = difflib.get_close_matches(fmt.dataset, names, n=1)
-        raise ValueError(f"{name}:{n1}: dataset = {show(fmt.dataset)} is not in this export"
-                         + (f"; did you mean {show(hint[0])}?" if hint else "")
-                         + f" Its datasets: {listed}")
+        raise ValueError(f"{name}:{n1}: dataset = {show(fmt.dataset)} is not in this export; its "
+                         f"datasets: {listed}" + (f"; did you mean {show(hint[0])}?" if hint
+                                                  else ""))
     if len(found) > 1:
         raise ValueError(f"{name}:{n1}: {len(found)} datasets are named {show(fmt.dataset)}; "
                          "rename them apart in WebPlotDigitizer")
     return names, found[0]
+
+
+def _xy_labels(cells):
+    """The number of X,Y pairs of a row "X,Y,X,Y,..." (trailing empty cells allowed), else None."""
+    while cells and not cells[-1]:
+        cells = cells[:-1]
+    pairs = len(cells) // 2
+    if not cells or len(cells) % 2 or any(
+            (cells[2 * i].upper(), cells[2 * i + 1].upper()) != ("X", "Y") for i in range(pairs)):
+        return None
+    return pairs
 
 
 def _numbers(points, columns, fmt, h, name, decimal_comma):
@@ -325,7 +337,7 @@ def _numbers(points, columns, fmt, h, name, decimal_comma):
                 lo, hi = _valid_range(q, h)
                 raise ValueError(f"{name}:{p[0]}: {q} = {_cut(cell)} is not finite; valid range "
                                  f"[{lo * per:g}, {hi * per:g}] {fmt.unit(q)}")
-            out[i] = v if k == 0 else float(decimal.Decimal(text).scaleb(-k))
+            out[i] = v if k == 0 else float(decimal.Decimal(text).scaleb(-k, _EXACT))
         values[q] = out
     return lines, values
 
