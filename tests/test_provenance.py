@@ -10,6 +10,7 @@ import sys
 import pytest
 
 from jaxflow import __version__
+from jaxflow._provenance import shown
 from jaxflow.cli import main
 
 KEYS = {"version", "command", "jax_version", "devices", "inputs", "timestamp"}
@@ -19,8 +20,8 @@ def check(record, inputs=()):
     p = record["provenance"]
     assert set(p) == KEYS
     assert p["version"] == __version__ and p["devices"] and p["command"]
-    for path in inputs:
-        assert p["inputs"][str(path)] == hashlib.sha256(path.read_bytes()).hexdigest()
+    for path in inputs:  # shown relative to the working folder when inside it
+        assert p["inputs"][shown(path)] == hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def test_simulate_records_its_provenance(tmp_path):
@@ -111,3 +112,13 @@ def test_figures_only_some(tmp_path):
     assert sorted(p.name for p in (tmp_path / "f").iterdir()) == ["figures.json", "table1.png"]
     assert main(["figures", "--only", "7", "--quiet", "--out", str(tmp_path / "g")]) == 2
     assert not (tmp_path / "g").exists()
+
+
+def test_paths_inside_the_working_folder_are_shown_relative(tmp_path, monkeypatch):
+    inside = tmp_path / "data" / "b.csv"
+    inside.parent.mkdir()
+    inside.write_text("t,b\n0,0.005\n")
+    outside = tmp_path.parent / "elsewhere.csv"
+    monkeypatch.chdir(tmp_path)
+    assert shown(inside) == "data/b.csv" and shown("data/b.csv") == "data/b.csv"
+    assert shown(outside) == str(outside)
