@@ -28,6 +28,10 @@ UNITS = {p.name: p.unit for table in PARAMETERS.values() for p in table.values()
 DEFAULT_DELTA_DEG = DELTA.default
 # scene inputs that only one rheology reads: fixing them under the other one would be ignored
 RHEOLOGY_ONLY = {p.name: name for name, cls in RHEOLOGIES.items() for p in cls.parameters}
+#: mu(I) needs mu2 > delta (eq. 42); the fit keeps mu2 >= delta + this [deg], a sliver far below
+#: what data resolve (the mu(I) twin's sigma of mu2 is 0.012 deg) that keeps tan(mu2) - tan(delta)
+#: 1.7e-5 or more, above the round-off of the tangents by eleven orders
+MU2_GAP_DEG = 1e-3
 MESSAGE = 330  # characters at most of a planning error quoted after the campaign's file and line
 
 
@@ -68,6 +72,8 @@ class Campaign:
     steps: int
     tolerance: float
     stepping: str = "explicit"
+    starts: int = 1
+    seed: int = 0
 
     @property
     def names(self):
@@ -164,16 +170,22 @@ def load_campaign(path) -> Campaign:
         free.append(FreeParameter(name, initial, low, high, meta))
 
     optimizer = toml.table(doc, "optimizer", "the campaign file")
-    toml.check_keys(optimizer, ("steps", "tolerance"), "[optimizer]")
+    toml.check_keys(optimizer, ("steps", "tolerance", "starts", "seed"), "[optimizer]")
     steps = optimizer.get("steps", 100)
     if isinstance(steps, bool) or not isinstance(steps, int) or not 0 <= steps <= 100_000:
         toml.fail("steps", f"steps = {show(steps)} must be an integer in [0, 100000]")
     tolerance = toml.number(optimizer, "tolerance", "[optimizer]", 0.0, 1.0, required=False,
                             default=1e-9, low_open=True)
+    starts = optimizer.get("starts", 1)
+    if isinstance(starts, bool) or not isinstance(starts, int) or not 1 <= starts <= 1000:
+        toml.fail("starts", f"starts = {show(starts)} must be an integer in [1, 1000]")
+    seed = optimizer.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
+        toml.fail("seed", f"seed = {show(seed)} must be an integer in [0, 2^63)")
 
     campaign = Campaign(path=str(path), dataset=dataset, rheology=rheology, scheme=scheme,
                         nz=nz, courant=courant, free=tuple(free), fixed=fixed, steps=steps,
-                        tolerance=tolerance, stepping=stepping)
+                        tolerance=tolerance, stepping=stepping, starts=starts, seed=seed)
     _check_friction(toml, campaign)
     _check_plans(toml, campaign)
     return campaign
@@ -265,7 +277,10 @@ def _readable(err, hint):
 
 
 def _check_friction(toml, c):
-    """A static layer needs theta < delta at every slope (eq. 11), and mu(I) needs mu2 > mu_s."""
+    """A static layer needs theta < delta at every slope (eq. 11), and mu(I) needs mu2 > mu_s
+    (eq. 42): the bounds of delta and mu2 are independent, the fit excludes the points with
+    mu2 <= delta + MU2_GAP_DEG (:class:`~jaxflow.calibrate.model.Misfit`), and here the box must
+    hold some valid point and the initial values must be one."""
     steepest = max(c.dataset.slopes)
     free = {p.name: p for p in c.free}
     if "delta_deg" in free:
@@ -274,20 +289,29 @@ def _check_friction(toml, c):
             toml.fail("delta_deg", f"delta_deg: lower bound {low:g} deg is at or below the data "
                       f"set's steepest slope {steepest:g} deg; a static layer needs delta > theta "
                       f"(eq. 11): valid range ({steepest:g}, 90) deg")
-        delta_high = free["delta_deg"].high
     else:
-        delta = float(c.fixed.get("delta_deg", c.dataset.scene.get("delta_deg",
-                                                                    DEFAULT_DELTA_DEG)))
+        delta = _fixed(c, "delta_deg", DEFAULT_DELTA_DEG)
         if delta <= steepest:
             toml.fail("delta_deg", f"delta_deg = {delta:g} deg is at or below the data set's "
                       f"steepest slope {steepest:g} deg (eq. 11): valid range ({steepest:g}, 90) "
                       "deg")
-        delta_high = delta
-    if c.rheology == "mu-i":
-        if "mu2_deg" in free:
-            low = free["mu2_deg"].low
-        else:
-            low = float(c.fixed.get("mu2_deg", c.dataset.scene.get("mu2_deg", 28.0)))
-        if low <= delta_high:
-            toml.fail("mu2_deg", f"mu2_deg: {low:g} deg must exceed every delta_deg allowed "
-                      f"({delta_high:g} deg): mu(I) needs mu2 > mu_s (eq. 42)")
+    if c.rheology != "mu-i":
+        return
+    delta, mu2 = free.get("delta_deg"), free.get("mu2_deg")
+    delta_low = delta.low if delta else _fixed(c, "delta_deg", DEFAULT_DELTA_DEG)
+    delta_initial = delta.initial if delta else delta_low
+    mu2_high = mu2.high if mu2 else _fixed(c, "mu2_deg", 28.0)
+    mu2_initial = mu2.initial if mu2 else mu2_high
+    key = "mu2_deg" if mu2 or not delta else "delta_deg"
+    if mu2_high <= delta_low + MU2_GAP_DEG:
+        top = "upper bound " if mu2 else "= "
+        bottom = "'s lower bound " if delta else " = "
+        toml.fail(key, f"mu2_deg {top}{mu2_high:g} deg must exceed delta_deg{bottom}"
+                  f"{delta_low:g} deg: mu(I) needs mu2 > mu_s (eq. 42)")
+    if mu2_initial <= delta_initial + MU2_GAP_DEG:
+        toml.fail(key, f"initial mu2_deg {mu2_initial:g} deg must exceed delta_deg "
+                  f"{delta_initial:g} deg: mu(I) needs mu2 > mu_s (eq. 42)")
+
+
+def _fixed(c, name, default):
+    return float(c.fixed.get(name, c.dataset.scene.get(name, default)))

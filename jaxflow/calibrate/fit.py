@@ -44,7 +44,9 @@ import optax
 from jaxflow._files import atomic_write
 from jaxflow._provenance import provenance
 from jaxflow.calibrate.campaign import UNITS
+from jaxflow.calibrate.diagnose import diagnose
 from jaxflow.calibrate.model import Misfit
+from jaxflow.calibrate.starts import distinct_minima, latin_hypercube
 
 GRADIENT_TOLERANCE = 1e-10
 BOUND_FRACTION = 1e-6  # a parameter within this fraction of its range from a bound is on it
@@ -52,6 +54,10 @@ BOUND_FRACTION = 1e-6  # a parameter within this fraction of its range from a bo
 # nu = 1.0000000000000002e-05 in [1e-5, 1e-4]) starts sigmoid(-10) = 4.5e-5 of its range inside
 # instead, where the transform is not yet so flat that L-BFGS cannot leave it
 X_LIMIT = 10.0
+# the optimiser's last point is replaced by the best point visited only when that is lower by more
+# than this, relative: within it, two misfits differ by the optimiser's own stopping noise (the
+# default tolerance is 1e-9 relative change per step), and the last point is kept, bit for bit
+WORSE = 1e-9
 
 
 def write_json(path, record):
@@ -141,6 +147,92 @@ def uncertainty(J):
     return se, cov / np.outer(se, se), None
 
 
+def lbfgs_step(opt, objective):
+    """The jitted L-BFGS step x, state, *args -> x, state, misfit at the new x, gradient at x, of
+    ``objective(x, *args)`` (args traced: a profile's pinned value compiles once)."""
+    @jax.jit
+    def step(x, state, *args):
+        def f(z):
+            return objective(z, *args)
+        value, grad = optax.value_and_grad_from_state(f)(x, state=state)
+        updates, state = opt.update(grad, state, x, value=value, grad=grad, value_fn=f)
+        # the line search has already evaluated the misfit at the new point: reuse it
+        value = optax.tree_utils.tree_get(state, "value")
+        return optax.apply_updates(x, updates), state, value, grad
+    return step
+
+
+def descend(step, physical, x, state, reinit, *, names, steps, tolerance, history, previous,
+            log, label="", prefix="jaxflow calibrate", save=None, fail=None):
+    """L-BFGS steps from x until convergence (module docstring) or ``steps`` in all; appends
+    {step, misfit, parameters} to ``history`` and returns (x, state, converged).
+
+    physical: x -> parameter values (numpy); reinit: x -> a fresh optimiser state (the restart
+    off a bound); save(x, state, step, history) after each step; fail(k, x_before, p, value,
+    gnorm) raises for a value, gradient or point that is not finite."""
+    converged = False
+    for k in range(len(history), steps):
+        x_before = x
+        x, state, value, grad = step(x, state)
+        value = float(value)
+        p = physical(x)
+        gnorm = float(jnp.linalg.norm(grad))
+        if not (math.isfinite(value) and math.isfinite(gnorm) and np.isfinite(p).all()):
+            fail(k, x_before, p, value, gnorm)
+        history.append({"step": k + 1, "misfit": value,
+                        "parameters": dict(zip(names, p.tolist(), strict=True))})
+        shown = ", ".join(f"{n} = {v:.6g}" for n, v in zip(names, p, strict=True))
+        log(f"{label}step {k + 1:4d}/{steps}  misfit {value:.6g}  {shown}  |grad| {gnorm:.2e}")
+        if save is not None:
+            save(x, state, k + 1, history)
+        change = abs(previous - value) / max(abs(previous), 1e-300)
+        if (change < tolerance and k > 0) or gnorm < GRADIENT_TOLERANCE:
+            # A parameter pinned on a bound has a vanishing gradient in x (the sigmoid is flat
+            # there), where L-BFGS stalls even when the optimum is inside: check it once more
+            # from the middle of that parameter's range.
+            s = np.asarray(jax.nn.sigmoid(x))
+            pinned = (s < BOUND_FRACTION) | (s > 1.0 - BOUND_FRACTION)
+            if pinned.any() and not any("restart" in h for h in history):
+                moved = [n for n, on in zip(names, pinned, strict=True) if on]
+                history[-1]["restart"] = moved
+                log(f"{prefix}: {', '.join(moved)} on a bound; restarting L-BFGS from the "
+                    "middle of its range")
+                x = jnp.where(jnp.asarray(pinned), 0.0, x)
+                state, previous = reinit(x), math.inf
+                continue
+            converged = True
+            break
+        previous = value
+    return x, state, converged
+
+
+def best_visited(history, start_point=None):
+    """(entry, last) of a run's history: the entry of lowest misfit ({step, misfit, parameters};
+    ``start_point``, step 0, counts) and the last one. The last is kept unless another is lower
+    by more than WORSE relative: a tie within the optimiser's own noise keeps its final point."""
+    visited = ([start_point] if start_point is not None else []) + list(history)
+    last = visited[-1]
+    lowest = min(visited, key=lambda h: h["misfit"])
+    if lowest["misfit"] < last["misfit"] - WORSE * abs(last["misfit"]):
+        return lowest, last
+    return last, last
+
+
+def _start_point(misfit, log):
+    """(p0, x0): the campaign's initial values, moved off a bound that the sigmoid cannot leave."""
+    p0 = misfit.initial()
+    with np.errstate(divide="ignore"):  # an initial value next to a bound: x = +-inf
+        x0 = misfit.to_unconstrained(p0)
+    if not bool(jnp.all(jnp.abs(x0) <= X_LIMIT)):
+        x0 = jnp.clip(x0, -X_LIMIT, X_LIMIT)
+        moved = p0
+        p0 = np.asarray(misfit.to_physical(x0))
+        log("jaxflow calibrate: " + ", ".join(
+            f"initial {n} = {a:.17g} is next to a bound: starting at {b:.6g}"
+            for n, a, b in zip(misfit.names, moved, p0, strict=True) if a != b))
+    return p0, x0
+
+
 def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_every=1,
               economical=True):
     """Fit ``campaign``; returns the JSON-ready record (and writes it to ``json_path``).
@@ -152,40 +244,23 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
     start = time.perf_counter()
     misfit = Misfit(campaign, economical=economical)
     names = misfit.names
-    p0 = misfit.initial()
-    with np.errstate(divide="ignore"):  # an initial value next to a bound: x = +-inf
-        x0 = misfit.to_unconstrained(p0)
-    if not bool(jnp.all(jnp.abs(x0) <= X_LIMIT)):
-        x0 = jnp.clip(x0, -X_LIMIT, X_LIMIT)
-        moved = p0
-        p0 = np.asarray(misfit.to_physical(x0))
-        log("jaxflow calibrate: " + ", ".join(
-            f"initial {n} = {a:.17g} is next to a bound: starting at {b:.6g}"
-            for n, a, b in zip(names, moved, p0, strict=True) if a != b))
-
+    p0, x0 = _start_point(misfit, log)
     opt = optax.lbfgs()
     # residuals and their Jacobian (one compiled program for every slope): the initial gradient,
     # the final misfit and the uncertainty
     linearised = jax.jit(misfit.jacobian_physical)
-
-    @jax.jit
-    def step(x, state):
-        value, grad = optax.value_and_grad_from_state(misfit.objective)(x, state=state)
-        updates, state = opt.update(grad, state, x, value=value, grad=grad,
-                                    value_fn=misfit.objective)
-        # the line search has already evaluated the misfit at the new point: reuse it
-        value = optax.tree_utils.tree_get(state, "value")
-        return optax.apply_updates(x, updates), state, value, grad
+    step = lbfgs_step(opt, misfit.objective)
+    xs = [x0, *latin_hypercube(misfit, campaign.starts - 1, campaign.seed, X_LIMIT)]
 
     # the checkpoint is read before anything compiles: a wrong one fails at once
     checkpoint = checkpoint_path(json_path) if json_path else None
     stamp = fingerprint(campaign, misfit)
-    x, state, done, history, spent = x0, _init(opt, x0), 0, [], 0.0
+    x, state, history, spent, runs = x0, _init(opt, x0), [], 0.0, []
     if resume:
         if checkpoint is None or not checkpoint.exists():
             raise ValueError(f"--resume: no checkpoint {str(checkpoint)!r} to resume from")
-        x, state, done, history, spent = _load_checkpoint(checkpoint, state, names, stamp,
-                                                          campaign.steps)
+        x, state, _, history, spent, runs = _load_checkpoint(checkpoint, state, names, stamp,
+                                                             campaign.steps, len(xs))
 
     log(f"jaxflow calibrate: {campaign.path}: {len(campaign.dataset.slopes)} slopes, "
         f"{campaign.dataset.n_observations} observations, free {', '.join(names)}; compiling ...")
@@ -199,51 +274,57 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
     log(f"jaxflow calibrate: initial misfit {float(f0):.6g} (after "
         f"{time.perf_counter() - start:.1f} s)")
     if resume:
-        log(f"jaxflow calibrate: resumed at step {done}, misfit {history[-1]['misfit']:.6g}"
-            if history else "jaxflow calibrate: resumed before the first step")
+        done = f"start {len(runs) + 1}/{len(xs)}, " if len(xs) > 1 else ""
+        log(f"jaxflow calibrate: resumed at {done}step {len(history)}, misfit "
+            f"{history[-1]['misfit']:.6g}" if history else
+            f"jaxflow calibrate: resumed before the first step{' of ' + done[:-2] if done else ''}")
 
-    converged = False
-    previous = history[-1]["misfit"] if history else float(f0)
-    for k in range(done, campaign.steps):
-        x_before = x
-        x, state, value, grad = step(x, state)
-        value = float(value)
-        p = np.asarray(misfit.to_physical(x))
-        gnorm = float(jnp.linalg.norm(grad))
-        if not (math.isfinite(value) and math.isfinite(gnorm) and np.isfinite(p).all()):
-            at = np.asarray(misfit.to_physical(x_before)) if not np.isfinite(p).all() else p
-            r_at, J_at = ((np.asarray(a) for a in linearised(jnp.asarray(at)))
-                          if np.isfinite(at).all() else (None, None))
-            what = ("the misfit" if not math.isfinite(value) else "its gradient"
-                    if not math.isfinite(gnorm) else "the next L-BFGS point")
-            raise _not_finite(misfit, f"step {k + 1}", at, r_at, J_at, what)
-        history.append({"step": k + 1, "misfit": value,
-                        "parameters": dict(zip(names, p.tolist(), strict=True))})
-        shown = ", ".join(f"{n} = {v:.6g}" for n, v in zip(names, p, strict=True))
-        log(f"step {k + 1:4d}/{campaign.steps}  misfit {value:.6g}  {shown}  |grad| {gnorm:.2e}")
-        if checkpoint and (k + 1) % checkpoint_every == 0:
-            _save_checkpoint(checkpoint, x, state, k + 1, history, stamp,
-                             spent + time.perf_counter() - start)
-        change = abs(previous - value) / max(abs(previous), 1e-300)
-        if (change < campaign.tolerance and k > 0) or gnorm < GRADIENT_TOLERANCE:
-            # A parameter pinned on a bound has a vanishing gradient in x (the sigmoid is flat
-            # there), where L-BFGS stalls even when the optimum is inside: check it once more
-            # from the middle of that parameter's range.
-            s = np.asarray(jax.nn.sigmoid(x))
-            pinned = (s < BOUND_FRACTION) | (s > 1.0 - BOUND_FRACTION)
-            if pinned.any() and not any("restart" in h for h in history):
-                moved = [n for n, on in zip(names, pinned, strict=True) if on]
-                history[-1]["restart"] = moved
-                log(f"jaxflow calibrate: {', '.join(moved)} on a bound; restarting L-BFGS from "
-                    "the middle of its range")
-                x = jnp.where(jnp.asarray(pinned), 0.0, x)
-                state, previous = _init(opt, x), math.inf
-                continue
-            converged = True
-            break
-        previous = value
+    def physical(x):
+        return np.asarray(misfit.to_physical(x))
 
-    p = np.asarray(misfit.to_physical(x)) if history else p0
+    def fail(k, x_before, p, value, gnorm):
+        at = physical(x_before) if not np.isfinite(p).all() else p
+        r_at, J_at = ((np.asarray(a) for a in linearised(jnp.asarray(at)))
+                      if np.isfinite(at).all() else (None, None))
+        what = ("the misfit" if not math.isfinite(value) else "its gradient"
+                if not math.isfinite(gnorm) else "the next L-BFGS point")
+        raise _not_finite(misfit, f"step {k + 1}", at, r_at, J_at, what)
+
+    first = len(runs)  # x, state and history above belong to this start
+    for i in range(first, len(xs)):
+        if i > first:
+            x, state, history = xs[i], _init(opt, xs[i]), []
+        if i == 0:
+            point = {"step": 0, "misfit": float(f0), "parameters": initial["parameters"]}
+        else:
+            point = _misfit_at(misfit, linearised, physical(xs[i]), i)
+        label = f"start {i + 1}/{len(xs)}  " if len(xs) > 1 else ""
+        if label:
+            log(f"jaxflow calibrate: start {i + 1}/{len(xs)} at " + ", ".join(
+                f"{n} = {v:.6g}" for n, v in point["parameters"].items()))
+
+        def save(x, state, done, history, i=i):
+            if checkpoint and done % checkpoint_every == 0:
+                _save_checkpoint(checkpoint, x, state, done, history, stamp,
+                                 spent + time.perf_counter() - start, runs)
+
+        x, state, converged = descend(
+            step, physical, x, state, lambda x: _init(opt, x), names=names,
+            steps=campaign.steps, tolerance=campaign.tolerance, history=history,
+            previous=history[-1]["misfit"] if history else point["misfit"], log=log,
+            label=label, save=save, fail=fail)
+        runs.append({"start": i + 1, "from": point, "history": history,
+                     "converged": converged})
+        if checkpoint and i + 1 < len(xs):  # a kill from here resumes at the next start
+            _save_checkpoint(checkpoint, xs[i + 1], _init(opt, xs[i + 1]), 0, [], stamp,
+                             spent + time.perf_counter() - start, runs)
+
+    ends = [{"start": run["start"], "converged": run["converged"],
+             **best_visited(run["history"], run["from"])[0]} for run in runs]
+    chosen = runs[min(range(len(runs)), key=lambda i: ends[i]["misfit"])]
+    best, last = best_visited(chosen["history"], chosen["from"])
+    history, converged = chosen["history"], chosen["converged"]
+    p = np.array([best["parameters"][n] for n in names])
     r, J = (np.asarray(a) for a in linearised(jnp.asarray(p)))
     final = float(r @ r)
     if not (math.isfinite(final) and np.isfinite(J).all()):
@@ -267,8 +348,15 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
         "history": history, "wall_time_s": spent + time.perf_counter() - start,
         "misfit_definition": "sum over observations of ((model - data) / sigma)^2",
         "optimizer": "optax.lbfgs (zoom line search), bounds by sigmoid (log-sigmoid for nu)",
-        "provenance": provenance([campaign.path, *getattr(campaign.dataset, "files", ())]),
+        "best": {"parameters": dict(zip(names, p.tolist(), strict=True)), "misfit": final,
+                 "start": chosen["start"], "step": best["step"]},
+        "final": {"parameters": last["parameters"], "misfit": last["misfit"],
+                  "step": last["step"]},
+        "starts": distinct_minima(misfit, ends),
+        "seed": campaign.seed,
     }
+    record.update(diagnose(misfit, record, se, dof))
+    record["provenance"] = provenance([campaign.path, *getattr(campaign.dataset, "files", ())])
     if json_path:
         write_json(json_path, record)
         if checkpoint and checkpoint.exists():
@@ -276,14 +364,26 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
     return record
 
 
-def _save_checkpoint(path, x, state, step, history, stamp, elapsed):
+def _misfit_at(misfit, linearised, p, i):
+    """The visited point {step 0, misfit, parameters} where start i begins."""
+    r = np.asarray(linearised(jnp.asarray(p))[0])
+    value = float(r @ r)
+    if not math.isfinite(value):
+        raise _not_finite(misfit, f"the point of start {i + 1}", p, r, None)
+    return {"step": 0, "misfit": value, "parameters": dict(zip(misfit.names, p.tolist(),
+                                                               strict=True))}
+
+
+def _save_checkpoint(path, x, state, step, history, stamp, elapsed, runs=()):
+    """runs: the starts finished before this one (their histories)."""
     leaves = jax.tree_util.tree_leaves(state)
     arrays = {f"leaf{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)}
 
     def write(tmp):
         with open(tmp, "wb") as f:
             np.savez(f, x=np.asarray(x), step=step, history=json.dumps(history),
-                     fingerprint=json.dumps(stamp), elapsed=float(elapsed), **arrays)
+                     fingerprint=json.dumps(stamp), elapsed=float(elapsed),
+                     starts=json.dumps(list(runs)), **arrays)
     atomic_write(path, write)
 
 
@@ -291,10 +391,10 @@ class _Foreign(Exception):
     """A checkpoint file that is not what jaxflow writes."""
 
 
-def _load_checkpoint(path, template, names, stamp, max_steps):
-    """(x, state, step, history, elapsed [s]) from ``path``; a one-line ValueError for a file
-    that is not a checkpoint of this campaign (garbage, truncated, foreign, a folder, a digest
-    that differs)."""
+def _load_checkpoint(path, template, names, stamp, max_steps, n_starts=1):
+    """(x, state, step, history, elapsed [s], the finished starts) from ``path``; a one-line
+    ValueError for a file that is not a checkpoint of this campaign (garbage, truncated, foreign,
+    a folder, a digest that differs)."""
     shown = str(path) if str(path).isprintable() else repr(str(path))
     if not path.is_file() and path.exists():  # a FIFO would block np.load
         raise ValueError(f"--resume: {shown}: not a jaxflow checkpoint (not a regular file)")
@@ -317,7 +417,7 @@ def _load_checkpoint(path, template, names, stamp, max_steps):
         raise ValueError(f"--resume: {shown} belongs to another campaign: {named} changed since "
                          "it was written; start again without --resume (or give another --json)")
     try:
-        return _checkpoint_contents(stored, template, names, max_steps)
+        return _checkpoint_contents(stored, template, names, max_steps, n_starts)
     except (_Foreign, ValueError, TypeError, KeyError, IndexError, AttributeError) as err:
         reason = _cut(err) if isinstance(err, _Foreign) else f"{type(err).__name__}: {_cut(err)}"
         raise ValueError(f"--resume: {shown}: not a valid jaxflow checkpoint ({reason})") from None
@@ -337,11 +437,11 @@ def _scalar(stored, key):
     return value[()]
 
 
-def _checkpoint_contents(stored, template, names, max_steps):
+def _checkpoint_contents(stored, template, names, max_steps, n_starts):
     leaves, treedef = jax.tree_util.tree_flatten(template)
-    expected = {"x", "step", "history", "fingerprint", "elapsed",
+    expected = {"x", "step", "history", "fingerprint", "elapsed", "starts",
                 *(f"leaf{i}" for i in range(len(leaves)))}
-    if set(stored) != expected:
+    if set(stored) | {"starts"} != expected:  # a checkpoint of one start may predate "starts"
         raise _Foreign(f"arrays {sorted(set(stored) ^ expected)[:4]} unexpected or missing")
     state_leaves = []
     for i, leaf in enumerate(leaves):
@@ -363,6 +463,20 @@ def _checkpoint_contents(stored, template, names, max_steps):
     if not isinstance(history, list) or len(history) != int(step):
         raise _Foreign(f"a history of {len(history) if isinstance(history, list) else '?'} "
                        f"steps for step {step}")
+    runs = json.loads(str(_scalar(stored, "starts"))) if "starts" in stored else []
+    if not (isinstance(runs, list) and len(runs) < n_starts and all(
+            isinstance(run, dict) and run.get("start") == i and isinstance(run.get("history"), list)
+            and isinstance(run.get("from"), dict) and isinstance(run.get("converged"), bool)
+            for i, run in enumerate(runs, start=1))):
+        raise _Foreign(f"its finished starts are not {n_starts - 1} or fewer runs")
+    _check_history(history, names)
+    for run in runs:
+        _check_history(run["history"], names)
+    state = jax.tree_util.tree_unflatten(treedef, state_leaves)
+    return jnp.asarray(x), state, int(step), history, elapsed, runs
+
+
+def _check_history(history, names):
     for k, h in enumerate(history, start=1):
         ok = (isinstance(h, dict) and h.get("step") == k
               and isinstance(h.get("misfit"), float) and math.isfinite(h["misfit"])
@@ -371,5 +485,3 @@ def _checkpoint_contents(stored, template, names, max_steps):
             raise _Foreign(f"history entry {k} is malformed")
         if list(h["parameters"]) != list(names):
             raise _Foreign(f"its parameters {list(h['parameters'])} are not {list(names)}")
-    state = jax.tree_util.tree_unflatten(treedef, state_leaves)
-    return jnp.asarray(x), state, int(step), history, elapsed

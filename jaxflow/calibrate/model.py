@@ -3,13 +3,18 @@
 misfit = sum over every observation of ((model - data) / sigma)^2, a chi-square: b(t) samples,
 U(Z) samples and stopping times, all slopes together. Free parameters are optimised in an
 unconstrained variable x mapped into their bounds: p = low + (high - low) sigmoid(x), in log space
-for nu. Each slope has its own static plan (a static argument of the jitted solver), built once
-per campaign at the corner of the parameter box that needs the most steps (each parameter at its
-``worst`` bound: nu and mu2 high, delta low, ...). For constant viscosity it fixes only the
-largest number of steps, and each evaluation takes the CFL step (30) of the parameters it
-evaluates, so its cost follows them (an adaptive plan); mu(I) and side-wall campaigns keep the
-corner's fixed grid. A slope is simulated only as far as its last observation, or until the
-layer has stopped when a stopping time is observed; b is reconstructed only at the observation
+for nu. mu(I) needs mu2 > delta (eq. 42): where the box of a campaign holds points with mu2 <=
+delta + MU2_GAP_DEG, the lower limit of mu2 follows delta, mu2 = L + (mu2_high - L) sigmoid(x) with
+L = max(mu2_low, delta + MU2_GAP_DEG) (the gap mu2 - delta is the fitted positive variable there),
+so that every x gives a valid point and the points with mu2 <= delta are never visited; a fixed
+partner narrows the box once (:meth:`Misfit.limits`). A box that already excludes them is mapped
+as before, bit for bit. Each slope has its own static plan (a static argument of the jitted
+solver), built once per campaign at the corner of the parameter box that needs the most steps (each
+parameter at its ``worst`` bound: nu and mu2 high, delta low, ...). For constant viscosity it
+fixes only the largest number of steps, and each evaluation takes the CFL step (30) of the
+parameters it evaluates, so its cost follows them (an adaptive plan); mu(I) and side-wall campaigns
+keep the corner's fixed grid. A slope is simulated only as far as its last observation, or until
+the layer has stopped when a stopping time is observed; b is reconstructed only at the observation
 times, from the profiles of the two steps around each (``Solution.sample_b``, equal to
 interpolating b recorded at every step), and the steps after the stop are skipped
 (``economical=False`` runs every slope to its stopping bound, records b at every step and skips
@@ -30,6 +35,7 @@ import numpy as np
 
 from jaxflow import timegrid
 from jaxflow._pytree import along
+from jaxflow.calibrate.campaign import MU2_GAP_DEG
 from jaxflow.observables import threshold_height
 from jaxflow.profiles import BagnoldProfile, ExponentialProfile, LinearProfile
 from jaxflow.rheology import RHEOLOGIES
@@ -62,9 +68,8 @@ class Misfit:
         self.adjoint = adjoint
         self.names = campaign.names
         self.inputs = {**DEFAULTS, **campaign.dataset.scene, **campaign.fixed}
-        self.low = np.array([p.low for p in campaign.free])
-        self.high = np.array([p.high for p in campaign.free])
         self.log = np.array([p.log_scale for p in campaign.free])
+        self.low, self.high, self.coupled = self.limits()
         mentioned = {*self.names, *campaign.fixed, *campaign.dataset.scene}
         self.terms = source_terms(mentioned)
         # The time step follows the parameters (an adaptive plan) where C0 of eq. (32) does not
@@ -78,12 +83,43 @@ class Misfit:
         self.groups = [self._group(theta) for theta in campaign.dataset.slopes]
 
     # -- parameters ---------------------------------------------------------------------------
-    def to_physical(self, x):
+    def limits(self):
+        """(low, high, coupled): the box of the free parameters, narrowed where a fixed delta or
+        mu2 would leave mu2 <= delta + MU2_GAP_DEG inside it, and the indices (delta, mu2) of
+        the two free parameters whose limits follow each other (None when the box already
+        keeps mu2 > delta + MU2_GAP_DEG)."""
+        low = np.array([p.low for p in self.campaign.free])
+        high = np.array([p.high for p in self.campaign.free])
+        if self.campaign.rheology != "mu-i":
+            return low, high, None
+        index = {n: i for i, n in enumerate(self.names)}
+        d, m = index.get("delta_deg"), index.get("mu2_deg")
+        if d is not None and m is not None:
+            return low, high, ((d, m) if low[m] <= high[d] + MU2_GAP_DEG else None)
+        if m is not None and low[m] <= self.inputs["delta_deg"] + MU2_GAP_DEG:
+            low[m] = self.inputs["delta_deg"] + MU2_GAP_DEG
+        if d is not None and high[d] >= self.inputs["mu2_deg"] - MU2_GAP_DEG:
+            high[d] = self.inputs["mu2_deg"] - MU2_GAP_DEG
+        return low, high, None
+
+    def to_physical(self, x, pinned=None):
+        """Physical values of the fitted variables x; ``pinned`` = (k, value): parameter k held
+        at ``value`` (x[k] is then ignored; a profile), the others mapped into what is left."""
         s = jax.nn.sigmoid(x)
         lo = jnp.where(self.log, jnp.log(self.low), self.low)
         hi = jnp.where(self.log, jnp.log(self.high), self.high)
         y = lo + (hi - lo) * s
-        return jnp.where(self.log, jnp.exp(y), y)
+        p = jnp.where(self.log, jnp.exp(y), y)
+        if pinned is not None:
+            p = p.at[pinned[0]].set(pinned[1])
+        if self.coupled is None:
+            return p
+        d, m = self.coupled  # mu2's lower limit follows delta, or delta's upper a pinned mu2
+        if pinned is not None and pinned[0] == m:
+            top = jnp.minimum(self.high[d], p[m] - MU2_GAP_DEG)
+            return p.at[d].set(self.low[d] + (top - self.low[d]) * s[d])
+        floor = jnp.maximum(self.low[m], p[d] + MU2_GAP_DEG)
+        return p.at[m].set(floor + (self.high[m] - floor) * s[m])
 
     def to_unconstrained(self, p):
         p = np.asarray(p, dtype=float)
@@ -91,7 +127,28 @@ class Misfit:
         hi = np.where(self.log, np.log(self.high), self.high)
         y = np.where(self.log, np.log(p), p)
         s = (y - lo) / (hi - lo)
+        if self.coupled is not None:
+            d, m = self.coupled
+            floor = max(self.low[m], p[d] + MU2_GAP_DEG)
+            s[m] = (p[m] - floor) / (self.high[m] - floor)
         return jnp.asarray(np.log(s / (1.0 - s)))
+
+    def fractions(self, p):
+        """Where values p lie in the box: per parameter, 0 at its lower limit and 1 at its upper
+        one, in the fitted variables (log for nu, mu2 above its limit that follows delta)."""
+        with np.errstate(divide="ignore"):  # on a limit: x = -inf or inf, fraction 0 or 1
+            return np.asarray(jax.nn.sigmoid(self.to_unconstrained(p)))
+
+    def span(self, k):
+        """(low, high) that parameter k can take in the box, its partner free."""
+        low, high = float(self.low[k]), float(self.high[k])
+        if self.coupled is not None:
+            d, m = self.coupled
+            if k == m:
+                low = max(low, float(self.low[d]) + MU2_GAP_DEG)
+            else:
+                high = min(high, float(self.high[m]) - MU2_GAP_DEG)
+        return low, high
 
     def initial(self):
         return np.array([p.initial for p in self.campaign.free])
