@@ -1,4 +1,4 @@
-"""Command line: ``jaxflow simulate | calibrate | figures | bench``.
+"""Command line: ``jaxflow simulate | calibrate | profile | figures | bench``.
 
 Errors in the input end the program with exit code 2 and one line naming the parameter, its value
 and the valid range; no output file is written unless the whole run succeeded (files are written
@@ -153,6 +153,18 @@ def build_parser():
     c.add_argument("--plot-only", action="store_true",
                    help="redraw the plot from the record at --json (after a kill while plotting)")
     c.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    pr = sub.add_parser("profile", help="profile likelihoods of a campaign's free parameters: "
+                        "chi2 minimised over the others along a grid of each")
+    pr.add_argument("campaign", help="campaign file, see calibration/README.md")
+    pr.add_argument("--json", metavar="PATH",
+                    help="profile record (default: results/<campaign name>_profile.json)")
+    pr.add_argument("--plot", metavar="PATH",
+                    help="delta chi2 against each parameter (default: next to --json)")
+    pr.add_argument("--points", type=int, default=21,
+                    help="grid values of each parameter, the best fit's added (21)")
+    pr.add_argument("--progress", action="store_true",
+                    help="a line per grid point on stderr even when it is not a terminal")
+    pr.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     f = sub.add_parser("figures", help="recompute the paper's Figures 5, 10-16 and Table 1")
     f.add_argument("--out", default="figures", help="output folder (figures)")
     f.add_argument("--only", metavar="LIST",
@@ -353,6 +365,8 @@ def run_calibrate(args, log):
     if args.plot_only:
         log(f"jaxflow calibrate: redrew {plot_path} from {json_path}")
         return 0
+    for line in record["warnings"]:
+        warn(line)
     shown = ", ".join(
         f"{n} = {v:.6g}" + (f" ± {record['uncertainty'][n]:.2g}"
                             if record["uncertainty"][n] is not None else " (unconstrained)")
@@ -361,6 +375,49 @@ def run_calibrate(args, log):
         f"(reduced chi2 {record['reduced_chi2']:.3g}), {record['steps']} steps, "
         f"converged: {record['converged']}; wrote {json_path} and {plot_path}")
     return 0
+
+
+def run_profile(args, log):
+    from jaxflow.calibrate import load_campaign
+    from jaxflow.calibrate.profile import MAX_POINTS, plot_profiles, profile
+
+    if not 3 <= args.points <= MAX_POINTS:  # before any work
+        raise ValueError(f"--points = {args.points} must be an integer in [3, {MAX_POINTS}]")
+    campaign = load_campaign(args.campaign)
+    stem = os.path.splitext(os.path.basename(args.campaign))[0]
+    json_path = (args.json if args.json is not None
+                 else os.path.join("results", f"{stem}_profile.json"))
+    plot_path = (args.plot if args.plot is not None
+                 else os.path.splitext(json_path)[0] + ".png")
+    inputs = [("campaign", args.campaign),
+              *(("data set file", path) for path in campaign.dataset.files)]
+    check_outputs([("--json" if args.json is not None else "--json (default)", json_path),
+                   ("--plot" if args.plot is not None else "--plot (default: next to --json)",
+                    plot_path)], inputs)
+    verbose = not args.quiet and (args.progress or sys.stderr.isatty())
+    record = profile(campaign, args.points, log=lambda msg: print(msg, file=sys.stderr),
+                     progress=log if verbose else None)
+    pending = []
+    try:
+        pending.append((staged(json_path, lambda tmp: _dump_json(record, tmp)), json_path))
+        pending.append((staged(plot_path, lambda tmp: plot_profiles(record, tmp)), plot_path))
+        for tmp, final in pending:
+            commit(tmp, final)
+    except BaseException:
+        for tmp, _ in pending:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        raise
+    shown = "; ".join(
+        f"{n}: 68% [{_end(p['ci68'][0])}, {_end(p['ci68'][1])}], 95% [{_end(p['ci95'][0])}, "
+        f"{_end(p['ci95'][1])}] {record['units'][n]}" for n, p in record["profiles"].items())
+    log(f"jaxflow profile: {shown}; chi2_min {record['chi2_min']:.6g}; "
+        f"{record['wall_time_s']:.0f} s; wrote {json_path} and {plot_path}")
+    return 0
+
+
+def _end(value):
+    return "open" if value is None else f"{value:.4g}"
 
 
 def run_figures(args, log):
@@ -462,6 +519,8 @@ def main(argv=None):
             return run_figures(args, log)
         if args.command == "calibrate":
             return run_calibrate(args, log)
+        if args.command == "profile":
+            return run_profile(args, log)
         if args.command == "bench":
             return run_bench(args, log)
         return run_simulate(args, log)

@@ -11,6 +11,14 @@ gradient in the unconstrained variables falls below 1e-10 in norm. A point that 
 parameter on a bound is restarted once from the middle of that parameter's range (the transform is
 flat at the bounds, so L-BFGS can stall there with the optimum inside); the history marks it.
 
+The result is the best point visited: the optimiser's last point unless a point visited before
+it (the initial one, or one before a restart off a bound) is lower by more than WORSE; the record
+keeps both (``best``, ``final``) and warns when they differ. ``[optimizer] starts = N`` fits from
+N points, the campaign's initial one and N - 1 of a seeded Latin hypercube
+(:mod:`~jaxflow.calibrate.starts`), one after the other, and reports the lowest; ``starts`` lists
+the distinct points they reached. The warnings (:mod:`~jaxflow.calibrate.diagnose`) say when the
+error bars below should not be read as they stand.
+
 Failures are loud: a misfit, gradient or parameter that is not finite (a sigma that overflows the
 weights, a profile that underflows) stops the fit with one line naming the residuals that caused
 it, and no record is written.
@@ -163,13 +171,15 @@ def lbfgs_step(opt, objective):
 
 
 def descend(step, physical, x, state, reinit, *, names, steps, tolerance, history, previous,
-            log, label="", prefix="jaxflow calibrate", save=None, fail=None):
+            log, label="", prefix="jaxflow calibrate", save=None, fail=None, fitted=None):
     """L-BFGS steps from x until convergence (module docstring) or ``steps`` in all; appends
     {step, misfit, parameters} to ``history`` and returns (x, state, converged).
 
-    physical: x -> parameter values (numpy); reinit: x -> a fresh optimiser state (the restart
-    off a bound); save(x, state, step, history) after each step; fail(k, x_before, p, value,
-    gnorm) raises for a value, gradient or point that is not finite."""
+    physical: x -> the values of the parameters ``names`` (numpy); fitted: the names of x's
+    entries (default ``names``); reinit: x -> a fresh optimiser state (the restart off a bound);
+    save(x, state, step, history) after each step; fail(k, x_before, p, value, gnorm) raises for
+    a value, gradient or point that is not finite."""
+    fitted = names if fitted is None else fitted
     converged = False
     for k in range(len(history), steps):
         x_before = x
@@ -193,7 +203,7 @@ def descend(step, physical, x, state, reinit, *, names, steps, tolerance, histor
             s = np.asarray(jax.nn.sigmoid(x))
             pinned = (s < BOUND_FRACTION) | (s > 1.0 - BOUND_FRACTION)
             if pinned.any() and not any("restart" in h for h in history):
-                moved = [n for n, on in zip(names, pinned, strict=True) if on]
+                moved = [n for n, on in zip(fitted, pinned, strict=True) if on]
                 history[-1]["restart"] = moved
                 log(f"{prefix}: {', '.join(moved)} on a bound; restarting L-BFGS from the "
                     "middle of its range")
