@@ -9,10 +9,11 @@ upper bound of the true minimum that is reached when the minimisation converges.
 
 Intervals: delta chi2 = chi2(value) - chi2_min, chi2_min the lowest misfit of the fit and of every
 profile. An end of the 68% (95%) interval is where delta chi2 first reaches 1 (3.84, the chi2
-quantiles of one degree of freedom) going out from the profile's minimum, interpolated linearly in
-the fitted variable between the two grid points around it; ``None`` when it is not reached before
-the bound: the data do not bound the parameter on that side within its bounds. For a linear model
-with Gaussian errors these are the Gauss-Newton intervals; the profile does not need either.
+quantiles of one degree of freedom) going out from the profile's minimum, between the two grid
+points around it, where sqrt(delta chi2) is interpolated linearly in the fitted variable (exact for
+a quadratic profile); ``None`` when it is not reached before the bound: the data do not bound the
+parameter on that side within its bounds. For a linear model with Gaussian errors these are the
+Gauss-Newton intervals; the profile needs neither.
 """
 
 from __future__ import annotations
@@ -95,8 +96,12 @@ def grid(misfit, k, points, best):
 
 def interval(values, delta, level, log_scale):
     """[low, high] where ``delta`` (delta chi2 on the sorted ``values``) first reaches ``level``
-    on each side of its minimum, linear in the fitted variable; an end not reached is None."""
+    on each side of its minimum; an end not reached is None. Between the two grid points around
+    the crossing, sqrt(delta chi2) is interpolated linearly in the fitted variable: exact for a
+    quadratic profile (|p - p*| / sigma), where interpolating delta chi2 itself would put the end
+    at sigma^2 / spacing, far inside when the grid is coarser than sigma."""
     t = np.log(values) if log_scale else np.asarray(values, float)
+    root = np.sqrt(np.maximum(np.asarray(delta, float), 0.0))
     i0 = int(np.argmin(delta))
     ends = []
     for side in (range(i0 - 1, -1, -1), range(i0 + 1, len(values))):
@@ -104,7 +109,8 @@ def interval(values, delta, level, log_scale):
         for i in side:
             if delta[i] >= level:
                 j = i + 1 if i < i0 else i - 1  # the grid point before it, below the level
-                f = (level - delta[j]) / (delta[i] - delta[j]) if delta[i] > delta[j] else 1.0
+                f = ((math.sqrt(level) - root[j]) / (root[i] - root[j])
+                     if root[i] > root[j] else 1.0)
                 s = t[j] + min(max(f, 0.0), 1.0) * (t[i] - t[j])
                 end = float(math.exp(s) if log_scale else s)
                 break
