@@ -701,8 +701,8 @@ def test_checkpoint_loader_survives_garbage(checkpoint_bytes):
             path = pathlib.Path(tmp) / "r.json.checkpoint.npz"
             path.write_bytes(contents)
             try:
-                x, state, step, history, elapsed = fit._load_checkpoint(path, template, names,
-                                                                        stamp, 10)
+                x, state, step, history, elapsed, _ = fit._load_checkpoint(
+                    path, template, names, stamp, 10)
             except ValueError as err:
                 message = str(err)
                 assert type(err) is ValueError and len(message.splitlines()) == 1, message

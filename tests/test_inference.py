@@ -247,6 +247,30 @@ def test_several_starts_report_the_lowest_of_the_minima_they_list(twin, well_pos
     assert r["seed"] == 11
 
 
+class Killed(Exception):
+    pass
+
+
+def test_a_run_of_several_starts_killed_in_its_second_resumes_exactly(twin, tmp_path):
+    campaign = load_campaign(twin("resume_starts", extra="starts = 2\nseed = 3"))
+    whole = calibrate(campaign, json_path=tmp_path / "whole.json", log=quiet)
+
+    def kill_in_the_second_start(message):
+        if message.startswith("start 2/2  step    2/"):
+            raise Killed
+
+    with pytest.raises(Killed):
+        calibrate(campaign, json_path=tmp_path / "part.json", log=kill_in_the_second_start)
+    resumed = calibrate(campaign, json_path=tmp_path / "part.json", resume=True, log=quiet)
+    # the same float64 steps from the same optimiser state: equal to round-off (1e-12 relative)
+    assert [m["starts"] for m in resumed["starts"]] == [m["starts"] for m in whole["starts"]]
+    for a, b in zip(resumed["starts"], whole["starts"], strict=True):
+        assert a["misfit"] == pytest.approx(b["misfit"], rel=1e-12)
+    for name, value in whole["parameters"].items():
+        assert resumed["parameters"][name] == pytest.approx(value, rel=1e-12)
+    assert not (tmp_path / "part.json.checkpoint.npz").exists()
+
+
 # ---- profile likelihoods -----------------------------------------------------------------------
 
 TABLE1 = f"""[campaign]

@@ -196,6 +196,8 @@ def profile(campaign, points=21, *, log=None, progress=None):
             elif profiles[name]["ci95"][end] is None:
                 warnings.append(f"the data do not bound {name} {side} within its bounds at 95% "
                                 f"(delta chi2 < {LEVELS['ci95']:.3g} there)")
+    for line in fit["warnings"]:
+        log(f"jaxflow profile: the fit: {line}")
     for line in warnings:
         log(f"jaxflow profile: {line}")
     return {
@@ -263,7 +265,7 @@ def plot_profiles(record, path):
         ax.axvline(record["best"]["parameters"][name], color="C3", lw=1, label="best fit")
         if record["units"][name] == "m^2/s":
             ax.set_xscale("log")
-        ax.set_ylim(-0.3, max(8.0, min(float(np.nanmax(delta)) * 1.05, 20.0)))
+        ax.set_ylim(-0.3, max(5.0, min(float(np.nanmax(delta)) * 1.05, 12.0)))
         low, high = prof["ci68"]
         shown = f"[{'open' if low is None else f'{low:.4g}'}, " \
                 f"{'open' if high is None else f'{high:.4g}'}]"
