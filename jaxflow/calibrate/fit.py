@@ -284,10 +284,10 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
     log(f"jaxflow calibrate: initial misfit {float(f0):.6g} (after "
         f"{time.perf_counter() - start:.1f} s)")
     if resume:
-        done = f"start {len(runs) + 1}/{len(xs)}, " if len(xs) > 1 else ""
-        log(f"jaxflow calibrate: resumed at {done}step {len(history)}, misfit "
+        of = f" of start {len(runs) + 1}/{len(xs)}" if len(xs) > 1 else ""
+        log(f"jaxflow calibrate: resumed at step {len(history)}{of}, misfit "
             f"{history[-1]['misfit']:.6g}" if history else
-            f"jaxflow calibrate: resumed before the first step{' of ' + done[:-2] if done else ''}")
+            f"jaxflow calibrate: resumed before the first step{of}")
 
     def physical(x):
         return np.asarray(misfit.to_physical(x))
@@ -313,7 +313,7 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
             log(f"jaxflow calibrate: start {i + 1}/{len(xs)} at " + ", ".join(
                 f"{n} = {v:.6g}" for n, v in point["parameters"].items()))
 
-        def save(x, state, done, history, i=i):
+        def save(x, state, done, history):
             if checkpoint and done % checkpoint_every == 0:
                 _save_checkpoint(checkpoint, x, state, done, history, stamp,
                                  spent + time.perf_counter() - start, runs)

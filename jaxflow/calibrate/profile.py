@@ -245,6 +245,17 @@ def _minimise_at(misfit, linearised, step, physical_of, opt, y, v, campaign, nam
     return y, lowest["misfit"], p, converged, on_bound, len(history)
 
 
+def _between(values, delta, log_scale, n=16):
+    """The curve between the grid points that the intervals assume (:func:`interval`): sqrt of
+    delta chi2 linear in the fitted variable."""
+    t = np.log(values) if log_scale else np.asarray(values, float)
+    root = np.sqrt(np.maximum(delta, 0.0))
+    f = np.linspace(0.0, 1.0, n)[:, None]
+    ts = (t[:-1] + f * np.diff(t)).T.ravel()
+    curve = ((root[:-1] + f * np.diff(root)) ** 2).T.ravel()
+    return (np.exp(ts) if log_scale else ts), curve
+
+
 def plot_profiles(record, path):
     """One panel per parameter: delta chi2 against its value, the 68% and 95% levels."""
     import matplotlib
@@ -258,17 +269,31 @@ def plot_profiles(record, path):
     for ax, name in zip(axes[0], names, strict=True):
         prof = record["profiles"][name]
         delta = np.asarray(prof["chi2"]) - record["chi2_min"]
-        ax.plot(prof["values"], delta, "o-", ms=3, color="C0")
+        log_scale = record["units"][name] == "m^2/s"
+        ax.plot(*_between(prof["values"], delta, log_scale), "-", color="C0", lw=1)
+        ax.plot(prof["values"], delta, "o", ms=3, color="C0")
         for (key, level), style in zip(LEVELS.items(), ("--", ":"), strict=True):
             ax.axhline(level, ls=style, color="0.4", lw=1,
                        label=f"Δχ² = {level:.3g} ({key[2:]}%)")
         ax.axvline(record["best"]["parameters"][name], color="C3", lw=1, label="best fit")
-        if record["units"][name] == "m^2/s":
+        for key, level in LEVELS.items():  # the interpolated ends
+            ends = [e for e in prof[key] if e is not None]
+            ax.plot(ends, [level] * len(ends), "|", ms=12, mew=2, color="k")
+        if log_scale:
             ax.set_xscale("log")
+        low, high = prof["ci95"]
+        if low is not None and high is not None:  # a narrow interval: show it, not the box
+            t = np.log if log_scale else np.asarray
+            width = float(t(high) - t(low))
+            span = float(t(prof["values"][-1]) - t(prof["values"][0]))
+            if width < 0.2 * span:
+                left, right = float(t(low)) - width, float(t(high)) + width
+                ax.set_xlim(*((math.exp(left), math.exp(right)) if log_scale
+                              else (left, right)))
         ax.set_ylim(-0.3, max(5.0, min(float(np.nanmax(delta)) * 1.05, 12.0)))
         low, high = prof["ci68"]
-        shown = f"[{'open' if low is None else f'{low:.4g}'}, " \
-                f"{'open' if high is None else f'{high:.4g}'}]"
+        shown = f"[{'open' if low is None else f'{low:.6g}'}, " \
+                f"{'open' if high is None else f'{high:.6g}'}]"
         ax.set(xlabel=f"{name} [{record['units'][name]}]", ylabel="Δχ² (others minimised)",
                title=f"{name}: 68% {shown}")
         ax.legend(fontsize=7)
