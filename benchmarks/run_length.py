@@ -32,11 +32,11 @@ import jax
 import numpy as np
 
 import jaxflow as jf
-
-jax.config.update("jax_enable_x64", True)  # the misfits are jitted and differentiated here
 from jaxflow.bench import interleaved
 from jaxflow.calibrate import load_campaign
 from jaxflow.calibrate.model import Misfit
+
+jax.config.update("jax_enable_x64", True)  # the misfits are jitted and differentiated here
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 CAMPAIGNS = ("quickstart.toml", "lusso2017_stopping_times.toml")

@@ -143,6 +143,55 @@ def locate_crossing(t0, dt, m0, m1):
     return t0 + dt * jnp.where(denom > 0.0, m0 / safe, 0.0)
 
 
+def dense_crossing(t0, dt, m, valid=True, iterations=4):
+    """Time near [t0, t0 + dt] where a quantity that was positive at t0 - 2 dt, t0 - dt, t0 and
+    is not at t0 + dt vanishes: m = (m_{-2}, m_{-1}, m_0 > 0, m_1 <= 0).
+
+    The stop of the projection scheme: m is max U (the top cell) of the three last moving
+    profiles and of the step's profile before the projection. That last value follows another
+    law than the others: in the step that stops the layer, the cell below the top is static and
+    its projection takes no part in the top cell's diffusion, so the drop from m_0 to m_1 is not
+    the continuation of the earlier ones (it is 10-15% smaller at 22 deg, nu = 5e-5, nz = 100).
+    Interpolating to it (:func:`locate_crossing`) gives a stop whose derivative with respect to
+    the parameters is off by several percent whenever the stop falls early in its step. Here the
+    root is that of the quadratic through the three moving samples, extrapolated forward (a grid
+    artefact left out, and the estimate continuous as the stop moves from one step to the next:
+    at the switch both stencils predict the same vanishing sample, to O(dt^3) of the third
+    derivative). It is found by Newton's method from the linear estimate and differentiated
+    implicitly (one last Newton step with the samples' derivatives). Where ``valid`` is False
+    (fewer than three moving samples) or the quadratic has no falling root in [0, 2], the linear
+    estimate between m_0 and m_1 is used.
+    """
+    m = jnp.asarray(m)
+    q = m.shape[0] - 1  # moving samples, at s = 1 - q, ..., 0
+    nodes = [float(j) for j in range(1 - q, 1)]
+
+    def p(s, m):  # the polynomial through the moving samples (Lagrange form)
+        total = 0.0
+        for j, sj in enumerate(nodes):
+            weight = 1.0
+            for sk in nodes:
+                if sk != sj:
+                    weight = weight * (s - sk) / (sj - sk)
+            total = total + m[j] * weight
+        return total
+
+    slope = jax.grad(p)
+    denom = m[-2] - m[-1]
+    safe = jnp.where(denom > 0.0, denom, 1.0)
+    linear = jnp.where(denom > 0.0, m[-2] / safe, 0.0)
+    frozen = jax.lax.stop_gradient(m)
+    s = jax.lax.stop_gradient(linear)
+    for _ in range(iterations):
+        d = slope(s, frozen)
+        s = jnp.clip(s - p(s, frozen) / jnp.where(d < 0.0, d, -1.0), 0.0, 2.0)
+    d = slope(s, frozen)
+    tolerance = 64.0 * jnp.finfo(m.dtype).eps * jnp.max(jnp.abs(frozen))  # Newton converged
+    ok = valid & (d < 0.0) & (jnp.abs(p(s, frozen)) <= tolerance)
+    quadratic = s - p(s, m) / jnp.where(ok, d, -1.0)
+    return t0 + dt * jnp.where(ok, quadratic, linear)
+
+
 def lowest_interface(t, b):
     """(t_c, b_min): time and depth of the lowest recorded interface (Figure 9) [s, m].
 

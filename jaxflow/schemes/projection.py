@@ -20,8 +20,10 @@ at the bed) and U_{nz+1} = U_nz (free surface, the top flux vanishes), a step is
 Both are written as a map U^n -> V^n with U^{n+1} = max(V^n, 0): V is U^{n+1/2} for the explicit
 step and, for the implicit one, U^{n+1} where it is positive and min(f, 0) elsewhere, so that in
 both cases max_j V^n <= 0 exactly when the layer is at rest after the step. The stop is the last
-step with max U^n > 0 >= max V^n after which the layer stays at rest, located inside the step by
-linear interpolation (t_stop = 0 when no cell centre lies in the initial flowing layer, which is
+step with max U^n > 0 >= max V^n after which the layer stays at rest, located near the step by
+extrapolating the cubic through max U of the last four moving profiles to its root
+(:func:`jaxflow.observables.dense_crossing`, whose derivative converges where linear
+interpolation's did not; t_stop = 0 when no cell centre lies in the initial flowing layer, which is
 then thinner than half a cell); a layer that starts again (S turning negative) resets it.
 
 Sources: S(t, Z) comes from the scene (:mod:`jaxflow.sources`): a constant is prepared once, a
@@ -82,7 +84,7 @@ from jaxflow.grid import Grid
 from jaxflow.observables import (
     BATCHED_INTERFACES,
     Block,
-    locate_crossing,
+    dense_crossing,
     lowest_interface,
     requests,
     resolved_curvature,
@@ -99,6 +101,7 @@ from jaxflow.timegrid import (
 )
 
 STEPPINGS = ("explicit", "implicit")
+STOP_SAMPLES = 4  # moving profiles whose max U extrapolates to the stop (dense_crossing)
 
 
 def refusal(scene):
@@ -416,14 +419,19 @@ def _run(scene, tangents, plan):
     def observe(state, V, scene, aux, i, positions, holds):
         """The block's stop, b records and observations, from its K profiles V before the
         projection (the profile after step k is max(V[k], 0))."""
-        m0, t_stop, b_prev = state
+        m_last, t_stop, b_prev = state
         dt = aux.dt
-        m1 = jnp.max(jax.lax.stop_gradient(V), axis=1)  # to find the stop; its derivative is
-        m_before = jnp.concatenate([m0[None], jnp.maximum(m1[:-1], 0.0)])  # that of the maxima
-        stops = (m_before > 0.0) & (m1 <= 0.0)  # of the two profiles around it, taken below
+        m1 = jnp.max(jax.lax.stop_gradient(V), axis=1)  # to find the stop
+        m_before = jnp.concatenate([m_last[-1:], jnp.maximum(m1[:-1], 0.0)])
+        stops = (m_before > 0.0) & (m1 <= 0.0)
         k = K - 1 - jnp.argmax(stops[::-1])  # the last one: the layer may start again (S < 0)
-        before = jnp.where(k > 0, jnp.maximum(jnp.max(V[jnp.maximum(k - 1, 0)]), 0.0), m0)
-        crossing = locate_crossing((i * K + k) * dt, dt, before, jnp.max(V[k]))
+        # max U (the top cell: U increases with Z) of the STOP_SAMPLES profiles up to the stop's
+        # step and of that step's profile before the projection, with their derivatives: the
+        # stop's dense output (observables.dense_crossing)
+        tops = jnp.concatenate([m_last, V[:, -1]])
+        n = i * K + k  # the step from the last moving profile U^n
+        window = jax.lax.dynamic_slice(tops, (k,), (STOP_SAMPLES + 1,))
+        crossing = dense_crossing(n * dt, dt, window, valid=n >= STOP_SAMPLES - 1)
         at_rest = m1[-1] <= 0.0
         t_stop = jnp.where(at_rest, jnp.where(jnp.any(stops), crossing, t_stop), jnp.inf)
         U = jnp.maximum(V, 0.0)
@@ -447,16 +455,17 @@ def _run(scene, tangents, plan):
         inside = iter(inside)
         values = tuple((U[pos], C0[pos]) if keep else next(inside)
                        for pos, keep in zip(positions, stored, strict=True))
-        return ((jnp.maximum(jnp.max(V[-1]), 0.0), t_stop, b_out[-1]), (b_out, values))
+        return ((jnp.maximum(tops[-STOP_SAMPLES:], 0.0), t_stop, b_out[-1]), (b_out, values))
 
-    def observe_end(state, U_end, scene, aux, i):
-        """:func:`observe` for a block without a stop or an observation inside it: b at its end."""
-        m0, t_stop, b_prev = state
+    def observe_end(state, U_end, tops, scene, aux, i):
+        """:func:`observe` for a block without a stop or an observation inside it: b at its end
+        (``tops``: max U of its last STOP_SAMPLES profiles)."""
+        _, t_stop, b_prev = state
         t = ((i + 1) * K) * aux.dt
         C0 = curvature(scene, aux, b_prev, t[None])
         b = locate(U_end[None], C0, scene)
         moving = jnp.max(U_end) > 0.0
-        return ((jnp.max(U_end), jnp.where(moving, jnp.inf, t_stop), b[-1]), (b, fills(b[-1])))
+        return ((tops, jnp.where(moving, jnp.inf, t_stop), b[-1]), (b, fills(b[-1])))
 
     def tangents_of(dstate, *extra):
         return None if tangents is None else (dstate, *extra, dscene, daux)
@@ -470,12 +479,15 @@ def _run(scene, tangents, plan):
         dstate, dout = (None, None) if dots is None else dots
         return (X_end, state, dstate, i + 1), (out, dout)
 
-    def quiet_block(core, X_end):
-        """A block without an observation or the stop inside it: its last profile alone."""
+    def quiet_block(core, ends):
+        """A block without an observation or the stop inside it: its last profile alone (and the
+        top cells of its last STOP_SAMPLES, rows as in X)."""
         _, state, dstate, i = core
-        (state, out), dots = along(lambda state, U, scene, aux: observe_end(state, U, scene, aux,
-                                                                            i),
-                                   (state, X_end[0], scene, aux), tangents_of(dstate, X_end[1:]))
+        X_end, tops = ends
+        (state, out), dots = along(
+            lambda state, U, tops, scene, aux: observe_end(state, U, tops, scene, aux, i),
+            (state, X_end[0], tops[:, 0], scene, aux),
+            tangents_of(dstate, X_end[1:], tops[:, 1:].T))
         dstate, dout = (None, None) if dots is None else dots
         return (X_end, state, dstate, i + 1), (out, dout)
 
@@ -486,14 +498,23 @@ def _run(scene, tangents, plan):
         the last profile; a block where the layer turns out to have stopped is run again in full."""
         if every < K or plan.track_lowest:
             return full_block(core, positions, holds)
-        X, state, _, i = core
-        X_end = jax.lax.cond(holds, lambda X: X, lambda X: jax.lax.scan(
-            lambda X, k: (body(i, scene, aux)(X, k)[0], None), X,
-            jnp.arange(K, dtype=dtype))[0], X)
-        stopped = (state[0] > 0.0) & (jnp.max(X_end[0]) <= 0.0)
+        X, state, dstate, i = core
+        # the top cells of the last STOP_SAMPLES profiles ride along (rows as in X), for the stop's
+        # dense output should the layer stop early in the next block
+        tops = state[0][:, None] if dstate is None else jnp.concatenate(
+            [state[0][:, None], dstate[0].T], axis=1)
+
+        def quiet_steps(X, tops):
+            def advance(carry, k):
+                X, tops = carry
+                X = body(i, scene, aux)(X, k)[0]
+                return (X, jnp.concatenate([tops[1:], X[None, :, -1]])), None
+            return jax.lax.scan(advance, (X, tops), jnp.arange(K, dtype=dtype))[0]
+        ends = jax.lax.cond(holds, lambda X, tops: (X, tops), quiet_steps, X, tops)
+        stopped = (state[0][-1] > 0.0) & (jnp.max(ends[0][0]) <= 0.0)
         return jax.lax.cond(holds | stopped,
-                            lambda core, X_end: full_block(core, positions, holds),
-                            quiet_block, core, X_end)
+                            lambda core, ends: full_block(core, positions, holds),
+                            quiet_block, core, ends)
 
     def skip_block(core, positions, holds):
         """A block after the stop (S >= 0 from now on, so U = 0 stays 0 and b = h) or past the
@@ -549,8 +570,8 @@ def _run(scene, tangents, plan):
         at_rest = (jnp.max(U0) <= 0.0) & (scene.source_at(0.0, scene.h) > 0.0)
         # entries never written are after the stop: U = 0, b = h; those at t = 0 are set at
         # the end, from the initial state (b0 exact)
-        return U0, (jnp.max(U0), jnp.where(at_rest, 0.0, jnp.inf).astype(dtype), scene.b0), fills(
-            scene.h)
+        return U0, (jnp.full(STOP_SAMPLES, U0[-1]), jnp.where(at_rest, 0.0, jnp.inf).astype(dtype),
+                    scene.b0), fills(scene.h)
 
     (U0, state, bufs), dots = along(start, (scene, aux), None if tangents is None else (
         dscene, daux))

@@ -1,0 +1,134 @@
+"""Do the derivatives converge to the model's as the grid refines? (issue 16)
+
+For each observable y(p) and parameter p, the AD derivative of the projection scheme (jax.grad
+on a fixed-grid plan, in float64) is compared with a smooth reference over a window of p: the
+derivative of a least-squares polynomial fitted to the values y(p) at the same points. The
+error is reported relative to the mean |reference| over the window (rms and max), at nz = 50 to
+400, with the order fitted to the rms errors against nz. The value's own wiggle (its largest
+distance from the fitted polynomial, in cells or in steps) is reported too.
+
+    python benchmarks/derivatives.py          # writes docs/derivatives.md and docs/derivatives.json
+
+Scenes: the paper's default (22 deg, delta = 26 deg, h = 0.02 m, b0 = 0.005 m, linear profile)
+with nu = 5e-5 m^2/s, and the mu(I) rheology with mu2 = tan 28 deg.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+import platform
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxflow as jf
+from jaxflow.convergence import fitted_order
+
+jax.config.update("jax_enable_x64", True)  # this script differentiates in float64
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+SIZES = (50, 100, 200, 400)
+POINTS = 61
+H = 0.02
+
+
+def window_error(f, p0, half, degree):
+    """(rms, max, wiggle) of the AD derivative of f over [p0 - half, p0 + half]."""
+    ps = p0 + np.linspace(-half, half, POINTS)
+    v, g = map(np.asarray, jax.jit(jax.vmap(jax.value_and_grad(f)))(jnp.asarray(ps)))
+    x = (ps - p0) / half
+    c = np.polyfit(x, v, degree)
+    ref = np.polyval(np.polyder(c), x) / half
+    err = (g - ref) / np.mean(np.abs(ref))
+    return float(np.sqrt(np.mean(err**2))), float(np.max(np.abs(err))), float(
+        np.max(np.abs(v - np.polyval(c, x))))
+
+
+def constant(nu=5e-5, delta_deg=26.0):
+    return jf.Scene.from_degrees(22.0, delta_deg, rheology=jf.ConstantViscosity(nu))
+
+
+def cases():
+    """(name, unit of the wiggle, builder(nz) -> (f, p0, half, degree, scale of the wiggle))."""
+    def t_stop_nu(nz):
+        plan = jf.plan(constant(5.5e-5), nz=nz, t_end=1.0)
+        f = lambda nu: jf.simulate(constant(nu), plan=plan).t_stop  # noqa: E731
+        return f, 5e-5, 0.05 * 5e-5, 4, plan.dt
+
+    def t_stop_delta(nz):
+        plan = jf.plan(constant(), nz=nz, t_end=1.2)
+        f = lambda d: jf.simulate(constant().replace(delta=d), plan=plan).t_stop  # noqa: E731
+        return f, math.radians(26.0), math.radians(0.1), 4, plan.dt
+
+    def b_at(nz):  # b(0.3 s) over +-1.5 cells of its travel
+        plan = jf.plan(constant(6e-5), nz=nz, t_end=0.5, samples=(0.3,))
+        f = lambda nu: jf.simulate(constant(nu), plan=plan).sample_b[0]  # noqa: E731
+        slope = abs(float(jax.grad(f)(5e-5)))
+        return f, 5e-5, 1.5 * (H / nz) / slope, 3, H / nz
+
+    def lowest(field):
+        def build(nz):
+            plan = jf.plan(constant(5.5e-5), nz=nz, t_end=1.0)
+            f = lambda nu: getattr(jf.simulate(constant(nu), plan=plan), field)  # noqa: E731
+            return f, 5e-5, 0.05 * 5e-5, 4, (H / nz if field == "b_min" else plan.dt)
+        return build
+
+    def mu_i_t_stop(nz):
+        def scene(mu2_deg):
+            return jf.Scene.from_degrees(22.0, rheology=jf.MuI(mu2=jnp.tan(jnp.radians(mu2_deg))))
+        plan = jf.plan(scene(27.5), nz=nz, t_end=1.5)
+        f = lambda m: jf.simulate(scene(m), plan=plan).t_stop  # noqa: E731
+        return f, 28.0, 0.25, 4, plan.dt
+
+    return [("t_stop wrt nu", "steps", t_stop_nu), ("t_stop wrt delta", "steps", t_stop_delta),
+            ("b(0.3 s) wrt nu", "cells", b_at), ("t_c wrt nu", "steps", lowest("t_c")),
+            ("b_min wrt nu", "cells", lowest("b_min")),
+            ("t_stop wrt mu2_deg (mu(I))", "steps", mu_i_t_stop)]
+
+
+def main():
+    started = time.time()
+    rows = []
+    for name, unit, build in cases():
+        errors = []
+        for nz in SIZES:
+            t0 = time.time()
+            f, p0, half, degree, scale = build(nz)
+            rms, worst, wiggle = window_error(f, p0, half, degree)
+            errors.append(rms)
+            rows.append(dict(quantity=name, nz=nz, rms=rms, max=worst, wiggle=wiggle / scale,
+                             wiggle_unit=unit, seconds=time.time() - t0))
+            print(f"{name:28s} nz={nz:4d} rms {rms:8.3%} max {worst:8.3%} wiggle "
+                  f"{wiggle / scale:.4f} {unit}  ({time.time() - t0:.0f} s)", file=sys.stderr,
+                  flush=True)
+        order = fitted_order(np.asarray(SIZES, float), np.asarray(errors))
+        for row in rows[-len(SIZES):]:
+            row["order"] = order
+    meta = dict(command="python benchmarks/derivatives.py", jax=jax.__version__,
+                machine=platform.processor() or platform.machine(),
+                wall_time_s=time.time() - started, points=POINTS, sizes=SIZES)
+    (ROOT / "docs" / "derivatives.json").write_text(json.dumps(dict(meta=meta, rows=rows),
+                                                               indent=1) + "\n")
+    lines = ["# Derivatives against the grid: do they converge?", "",
+             f"Generated by `{meta['command']}` ({meta['wall_time_s']:.0f} s, JAX {jax.__version__}"
+             f"); the method is in the script's docstring. Error: AD derivative against the "
+             f"derivative of a least-squares polynomial over a window of {POINTS} points, "
+             "relative to the mean |reference|. Wiggle: the value's largest distance from that "
+             "polynomial.", "",
+             "| quantity | nz | rms error | max error | value wiggle | fitted order (rms) |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        lines.append(f"| {r['quantity']} | {r['nz']} | {r['rms']:.3%} | {r['max']:.3%} | "
+                     f"{r['wiggle']:.4f} {r['wiggle_unit']} | {r['order']:.2f} |")
+    lines += ["", "Windows: nu +-5% (t_stop, t_c, b_min), +-1.5 cells of interface travel "
+              "(b at 0.3 s), delta +-0.1 deg, mu2 +-0.25 deg.", ""]
+    (ROOT / "docs" / "derivatives.md").write_text("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,58 @@
+"""Derivatives that converge with the grid (issue 16): the AD derivative of the stopping time
+against the derivative of a smooth fit to its values over a window of nu.
+
+The method is that of benchmarks/derivatives.py (its report: docs/derivatives.md), on fewer
+points and coarser grids so that it runs in seconds.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxflow as jf
+from jaxflow.observables import dense_crossing, locate_crossing
+
+NU = 5e-5  # m^2/s
+POINTS = 41
+
+
+def stop_derivative_error(nz, t_end=1.0):
+    """rms of (AD - reference) / mean |reference| of d t_stop / d nu over nu +-5%, on a fixed
+    grid; the reference is the derivative of a quartic fitted to the 41 values."""
+    scene = jf.Scene.from_degrees(22.0)
+
+    def of(nu):
+        return scene.replace(rheology=jf.ConstantViscosity(nu))
+    plan = jf.plan(of(1.05 * NU), nz=nz, t_end=t_end)
+    nus = NU * (1.0 + np.linspace(-0.05, 0.05, POINTS))
+    v, g = map(np.asarray, jax.jit(jax.vmap(jax.value_and_grad(
+        lambda nu: jf.simulate(of(nu), plan=plan).t_stop)))(jnp.asarray(nus)))
+    x = (nus - NU) / (0.05 * NU)
+    c = np.polyfit(x, v, 4)
+    ref = np.polyval(np.polyder(c), x) / (0.05 * NU)
+    return float(np.sqrt(np.mean(((g - ref) / np.mean(np.abs(ref))) ** 2)))
+
+
+def test_the_stopping_time_derivative_converges():
+    errors = [stop_derivative_error(nz) for nz in (50, 100, 200)]
+    # Measured 0.13%, 0.087%, 0.051% (linear interpolation inside the step gave 3-5% at every
+    # nz, cycling with the stop's position in its step). The bound is the issue's 0.5% at
+    # nz = 200, here asked of nz = 50 already; each refinement must lower the error by 10% at
+    # least, so a derivative error that stops decreasing with the grid fails.
+    assert errors[0] < 5e-3
+    assert errors[1] < 0.9 * errors[0] and errors[2] < 0.9 * errors[1], errors
+
+
+def test_dense_crossing_is_exact_for_a_cubic_and_continuous_across_steps():
+    def m(t):  # a falling cubic, root at t = 0.7
+        return (0.7 - t) * (1.0 + 0.3 * t + 0.5 * t * t)
+    dt = 0.05
+    for t0 in (0.66, 0.68, 0.695):  # the root in the step (t0, t0 + dt)
+        samples = jnp.asarray([m(t0 + k * dt) for k in (-3, -2, -1, 0, 1)])
+        # four samples at the nodes -3..0 determine the cubic: the root to round-off
+        assert float(dense_crossing(t0, dt, samples)) == pytest.approx(0.7, abs=1e-12)
+    # without four moving samples: the linear estimate between the last two
+    samples = jnp.asarray([1.0, 1.0, 1.0, 0.2, -0.2])
+    assert float(dense_crossing(0.0, 1.0, samples, valid=False)) == pytest.approx(
+        float(locate_crossing(0.0, 1.0, 0.2, -0.2)), abs=1e-15)
