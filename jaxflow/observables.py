@@ -196,8 +196,12 @@ def lowest_interface(t, b):
     """(t_c, b_min): time and depth of the lowest recorded interface (Figure 9) [s, m].
 
     The lowest sample is refined by the vertex of the parabola through it and its two neighbours
-    (any spacing), which is exact for a locally quadratic b(t). A minimum on the bed (b = 0, where
-    b is clipped) is not refined.
+    (any spacing), which is exact for a locally quadratic b(t). When the interface reaches the
+    bed (b_min = 0, where b is clipped) it stays there for an interval; t_c is then the middle of
+    the first such interval, whose ends are located continuously, by extrapolating the two
+    samples before it (and after it) linearly to b = 0. At the slope or viscosity where b_min
+    first reaches the bed the interval is a single point, at the vertex: t_c moves on
+    continuously instead of jumping to the first sample on the bed.
     """
     i = jnp.argmin(b)
     n = b.shape[0]
@@ -215,7 +219,30 @@ def lowest_interface(t, b):
     shift = jnp.where(ok, jnp.clip(-slope / (2.0 * safe), -h01, h12), 0.0)
     t_c = t1 + shift
     b_min = b1 + jnp.where(ok, slope * shift + a * shift**2, 0.0)
-    return t_c, jnp.maximum(b_min, 0.0)
+    on_bed = b1 <= 0.0
+    return jnp.where(on_bed, _bed_contact_middle(t, b), t_c), jnp.maximum(b_min, 0.0)
+
+
+def _bed_contact_middle(t, b):
+    """The middle of the first interval where b = 0, its ends extrapolated from the samples."""
+    n = b.shape[0]
+    index = jnp.arange(n)
+    first = jnp.argmax(b <= 0.0)  # first sample on the bed
+    leaving = (index > first) & (b > 0.0)
+    back = jnp.where(jnp.any(leaving), jnp.argmax(leaving), n)  # first sample off it again
+
+    def crossing(j, k, lo, hi):
+        """Where the line through samples j, k reaches b = 0, within [t[lo], t[hi]]."""
+        j, k = jnp.clip(j, 0, n - 1), jnp.clip(k, 0, n - 1)
+        db = b[k] - b[j]
+        ok = (db != 0.0) & (t[k] != t[j])
+        root = t[j] - b[j] * (t[k] - t[j]) / jnp.where(ok, db, 1.0)
+        lo_t, hi_t = t[jnp.clip(lo, 0, n - 1)], t[jnp.clip(hi, 0, n - 1)]
+        return jnp.where(ok, jnp.clip(root, lo_t, hi_t), hi_t)
+
+    start = jnp.where(first >= 2, crossing(first - 2, first - 1, first - 1, first), t[first])
+    end = jnp.where(back + 1 < n, crossing(back + 1, back, back - 1, back), t[n - 1])
+    return 0.5 * (start + end)
 
 
 def threshold_height(U, h, u_threshold):

@@ -56,3 +56,31 @@ def test_dense_crossing_is_exact_for_a_cubic_and_continuous_across_steps():
     samples = jnp.asarray([1.0, 1.0, 1.0, 0.2, -0.2])
     assert float(dense_crossing(0.0, 1.0, samples, valid=False)) == pytest.approx(
         float(locate_crossing(0.0, 1.0, 0.2, -0.2)), abs=1e-15)
+
+
+def test_the_lowest_interface_moves_on_continuously_when_it_reaches_the_bed():
+    # 24 deg, nz = 100: b_min reaches the bed at nu ~ 6.41e-5. Before, t_c jumped there from the
+    # vertex (0.301 s) to the first sample on the bed (0.251 s) and then moved in whole steps
+    # (derivative 0); it is now the middle of the time on the bed, located continuously.
+    def of(nu):
+        return jf.Scene.from_degrees(24.0, rheology=jf.ConstantViscosity(nu))
+    plan = jf.plan(of(7e-5), nz=100)
+    nus = np.linspace(6.3e-5, 6.7e-5, 21)
+
+    def lowest(nu):
+        sol = jf.simulate(of(nu), plan=plan)
+        return sol.t_c, sol.b_min
+    (t_c, b_min), (g, _) = map(lambda x: tuple(map(np.asarray, x)), jax.jit(jax.vmap(
+        lambda nu: (lowest(nu), jax.jacfwd(lowest)(nu))))(jnp.asarray(nus)))
+    bed = b_min == 0.0
+    assert bed.any() and (~bed).any() and np.all(np.diff(bed.astype(int)) >= 0)
+    steps = np.abs(np.diff(t_c))
+    # no jump: the step across the threshold is no larger than 2x the largest step on the bed
+    # side (measured 1.2 ms against 0.86 ms; the old jump was 50 ms)
+    assert steps.max() <= 2.0 * steps[bed[1:] & bed[:-1]].max()
+    # on the bed the derivative is the slope of the values (central differences of the series,
+    # step 2e-7: measured within 4%; 10% allows for the curvature over the step)
+    inner = np.flatnonzero(bed[1:-1] & bed[:-2]) + 1
+    central = (t_c[inner + 1] - t_c[inner - 1]) / (nus[inner + 1] - nus[inner - 1])
+    np.testing.assert_allclose(g[inner], central, rtol=0.1)
+    assert np.all(g[inner] > 1e3)  # s per m^2/s: the bed time moves, it is not stuck at a sample

@@ -315,7 +315,15 @@ def test_solve_samples_the_exact_solution():
     np.testing.assert_array_equal(np.asarray(sol.U), np.asarray(U))
     np.testing.assert_array_equal(np.asarray(sol.snapshot_b), np.asarray(b))
     assert float(sol.t_stop) == float(t_stop)
-    assert float(sol.b_min) == 0.0 and float(sol.t_c) == pytest.approx(p.dt)  # eroded at once
+    # eroded at once: b_min = 0, and t_c the middle of the time on the bed (observables.
+    # lowest_interface), from the first record there to the redeposition, found here on a grid
+    # 200 times finer than the records; the ends are located from the records to within one
+    # record spacing, so t_c to within one
+    fine = np.linspace(0.0, 1.0, 100_001)
+    b_fine = np.asarray(analytic.interface(s, jnp.asarray(fine)))
+    back = fine[np.argmax((fine > p.dt) & (b_fine > 0.0))]
+    assert float(sol.b_min) == 0.0
+    assert float(sol.t_c) == pytest.approx(0.5 * (p.dt + back), abs=p.dt)
     assert float(sol.b[0]) == s.b0
 
 
