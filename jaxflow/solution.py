@@ -21,9 +21,9 @@ class Solution:
     t: record times [s], shape (R+1,), starting at 0 (one per step, not uniform, for the
     moving-interface scheme); b: interface position at t [m] (reconstructed from U by eq. 32 for
     the projection scheme, tracked by the moving-interface scheme, eq. 16 for the exact one);
-    t_stop: first time the whole layer is at rest, located within its step [s], +inf if it has not
-    stopped by the end; t_c, b_min: time [s] and
-    value [m] of the lowest interface; Z: cell centres [m], shape (nz,); snapshot_times [s], shape
+    t_stop: the time the whole layer comes to rest for good, located by a dense output near its
+    step [s], +inf if it has not stopped by the end; t_c, b_min: time [s] and value [m] of the
+    lowest interface (on the bed, b_min = 0 and t_c the middle of the first time there); Z: cell centres [m], shape (nz,); snapshot_times [s], shape
     (K,); U: velocity profiles at snapshot_times [m/s], shape (K, nz), linearly interpolated between
     steps; snapshot_b: interface position at snapshot_times [m], shape (K,), as b(t) recorded at
     every step and interpolated linearly in time would give it, whatever record_every is;
