@@ -12,6 +12,7 @@ computes from them outside follows the caller's setting (``jax_enable_x64``, def
 """
 
 from jaxflow import analytic as analytic
+from jaxflow._version import __version__ as __version__
 from jaxflow.profiles import BagnoldProfile as BagnoldProfile
 from jaxflow.profiles import ExponentialProfile as ExponentialProfile
 from jaxflow.profiles import LinearProfile as LinearProfile
@@ -29,8 +30,6 @@ from jaxflow.sources import SideWalls as SideWalls
 from jaxflow.sources import Tabulated as Tabulated
 from jaxflow.timegrid import Plan as Plan
 from jaxflow.timegrid import plan as plan
-
-__version__ = "0.1.0"
 
 __all__ = [
     "BagnoldProfile", "ConstantViscosity", "ExponentialProfile", "Friction", "FrontPassage",

@@ -32,7 +32,7 @@ def provenance(inputs=()):
     the paths of the inputs and of the program are shown by :func:`shown`."""
     import jax
 
-    from jaxflow import __version__
+    from jaxflow._version import __version__
 
     command = list(sys.argv)
     if command and pathlib.Path(command[0]).is_file():

@@ -88,7 +88,7 @@ def _times(text):
 def build_parser():
     parser = _Parser(prog="jaxflow", description="Static/flowing free-interface model "
                      "(Lusso, Bouchut, Ern, Mangeney 2017).")
-    from jaxflow import __version__
+    from jaxflow._version import __version__
 
     parser.add_argument("--version", action="version", version=f"jaxflow {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
