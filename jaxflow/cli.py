@@ -19,6 +19,7 @@ import tempfile
 import time
 
 from jaxflow._files import check_outputs, clean_stale, commit, staged, staging_prefix
+from jaxflow._progress import Progress, wanted
 from jaxflow._provenance import provenance
 from jaxflow.sources import OPTIONAL_TERMS
 
@@ -152,6 +153,9 @@ def build_parser():
                    help="continue a killed run from its last saved step")
     c.add_argument("--plot-only", action="store_true",
                    help="redraw the plot from the record at --json (after a kill while plotting)")
+    c.add_argument("--progress", action="store_true",
+                   help="elapsed time and time left on each step's line even when stderr is not "
+                        "a terminal")
     c.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     pr = sub.add_parser("profile", help="profile likelihoods of a campaign's free parameters: "
                         "chi2 minimised over the others along a grid of each")
@@ -169,6 +173,9 @@ def build_parser():
     f.add_argument("--out", default="figures", help="output folder (figures)")
     f.add_argument("--only", metavar="LIST",
                    help="some of them: figure numbers or table1, e.g. 5,13 (default: all)")
+    f.add_argument("--progress", action="store_true",
+                   help="a line per figure (elapsed, time left) on stderr even when it is not a "
+                        "terminal")
     f.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     b = sub.add_parser("bench", help="time a forward run and a gradient against a C loop")
     b.add_argument("--quick", action="store_true", help="fewer repetitions (under a minute)")
@@ -349,7 +356,10 @@ def run_calibrate(args, log):
         check_outputs([(json_option, json_path), ("checkpoint", checkpoint_path(json_path)),
                        (plot_option, plot_path)], inputs)
         try:
-            record = calibrate(campaign, json_path=json_path, resume=args.resume, log=log)
+            timing = (Progress(campaign.steps * campaign.starts, "step", bound=True,
+                               warmup=True) if wanted(args) else None)
+            record = calibrate(campaign, json_path=json_path, resume=args.resume, log=log,
+                               progress=timing)
         except KeyboardInterrupt:
             kept = checkpoint_path(json_path)
             raise Interrupted(f"interrupted; {kept} keeps the last finished step: continue with "
@@ -396,9 +406,8 @@ def run_profile(args, log):
     check_outputs([("--json" if args.json is not None else "--json (default)", json_path),
                    ("--plot" if args.plot is not None else "--plot (default: next to --json)",
                     plot_path)], inputs)
-    verbose = not args.quiet and (args.progress or sys.stderr.isatty())
     record = profile(campaign, args.points, log=lambda msg: print(msg, file=sys.stderr),
-                     progress=log if verbose else None)
+                     progress=log if wanted(args) else None)
     pending = []
     try:
         pending.append((staged(json_path, lambda tmp: _dump_json(record, tmp)), json_path))
@@ -439,7 +448,7 @@ def run_figures(args, log):
         raise ValueError(f"--out = {args.out!r}: cannot create it ({err.strerror})") from None
     start = time.perf_counter()
     try:
-        results = make_all(stage, log, names)
+        results = make_all(stage, names, progress=log if wanted(args) else None)
         for record in results.values():
             record["png"] = os.path.join(out, os.path.basename(record["png"]))
         _dump_json({"source": "jaxflow figures: model curves recomputed; experimental values "

@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import math
 import pathlib
+import time
 
 import numpy as np
 
 from jaxflow import analytic, paper
+from jaxflow._progress import Progress
 from jaxflow.profiles import BagnoldProfile, ExponentialProfile, LinearProfile
 from jaxflow.rheology import ConstantViscosity, Inviscid, MuI
 from jaxflow.scene import Scene
@@ -23,6 +25,10 @@ SLOPES = (19.0, 22.0, 24.0)
 PROFILES = {"linear": LinearProfile(), "exponential": ExponentialProfile(),
             "bagnold": BagnoldProfile()}
 NO_CURVES = "measured b(t), U(Z) of Figs. 2-3 not in this repository"
+STARS = "stars: experimental stopping times (Table 1)"
+# a time axis ends this fraction after the last stop it shows (model or experiment), so that the
+# stop and the flat b after it are both seen: the runs themselves go on to the planned t_end
+AFTER_STOP = 0.1
 
 
 def _plt():
@@ -54,9 +60,26 @@ def _finite(x):
 
 
 def _experimental_stops(ax, slopes=SLOPES, h=0.02):
-    for k, theta in enumerate(slopes):
-        ax.plot(paper.TABLE1_EXPERIMENT_T_STOP[theta], h, "k*", ms=9,
-                label="experiment t_stop (Table 1)" if k == 0 else None)
+    """Stars at Table 1's measured stopping times, on b = h; returns those times [s]."""
+    times = [paper.TABLE1_EXPERIMENT_T_STOP[theta] for theta in slopes]
+    for k, t in enumerate(times):
+        ax.plot(t, h, "k*", ms=9, label="experiment t_stop (Table 1)" if k == 0 else None)
+    return times
+
+
+def _time_axis(ax, sols, shown=()):
+    """End the time axis a little (AFTER_STOP) after the last stop of ``sols`` and of the times
+    ``shown`` (experimental stops); at the runs' end if one of them does not stop."""
+    stops = [float(sol.t_stop) for sol in sols]
+    if all(math.isfinite(t) for t in stops):
+        ax.set_xlim(0.0, (1.0 + AFTER_STOP) * max([*stops, *shown]))
+    else:
+        ax.set_xlim(0.0, max(float(np.asarray(sol.t)[-1]) for sol in sols))
+
+
+def _note(fig, *lines):
+    """What the figure cannot show, above its panels (not in a legend, where it covers curves)."""
+    fig.suptitle("; ".join(lines), fontsize=8)
 
 
 def _save(fig, out, name):
@@ -73,15 +96,18 @@ def _b_panels(out, name, panels, nz):
                              constrained_layout=True)
     data = {}
     for ax, (title, scene_of, key) in zip(axes, panels, strict=True):
+        sols = []
         for k, theta in enumerate(SLOPES):
             sol = simulate(scene_of(theta), nz=nz)
+            sols.append(sol)
             data[f"{key}/{theta:g}"] = _curve(sol)
             ax.plot(sol.t, sol.b, color=f"C{k}", label=f"θ = {theta:g}°")
-        _experimental_stops(ax)
+        _time_axis(ax, sols, _experimental_stops(ax))
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("t [s]")
     axes[0].set_ylabel("b [m]")
-    axes[0].legend(fontsize=8, title=NO_CURVES, title_fontsize=7)
+    axes[0].legend(fontsize=8, loc="best")
+    _note(fig, NO_CURVES, STARS)
     return {"png": _save(fig, out, name), "curves": data}
 
 
@@ -125,8 +151,8 @@ def figure_11(out, nz=200):
             ax, sol, f"Fig. 11: ν = {nu:g} m²/s, θ = {theta:g}°")
     axes[0].set_ylabel("Z [m]")
     for ax in axes:
-        ax.legend(fontsize=7)
-    axes[0].text(0.02, 0.98, NO_CURVES, transform=axes[0].transAxes, fontsize=7, va="top")
+        ax.legend(fontsize=7, loc="best")
+    _note(fig, NO_CURVES)
     return {"png": _save(fig, out, "figure11"), "profiles": data}
 
 
@@ -140,42 +166,67 @@ def figure_12(out, nz=200):
         data[f"{name}/profiles"] = _profiles_panel(axes[2 * i], sol,
                                                    f"Fig. 12: {name}, θ = 24°")
         axes[2 * i].set_ylabel("Z [m]")
-        axes[2 * i].legend(fontsize=7)
+        axes[2 * i].legend(fontsize=7, loc="best")
         ax = axes[2 * i + 1]
+        sols = []
         for k, theta in enumerate(SLOPES):
             s = simulate(_scene(theta, name, 5e-5), nz=nz)
+            sols.append(s)
             data[f"{name}/{theta:g}"] = _curve(s)
             ax.plot(s.t, s.b, color=f"C{k}", label=f"θ = {theta:g}°")
-        _experimental_stops(ax)
+        _time_axis(ax, sols, _experimental_stops(ax))
         ax.set_title(f"Fig. 12: {name}, ν = 5e-5 m²/s", fontsize=10)
         ax.set_xlabel("t [s]")
         ax.set_ylabel("b [m]")
-        ax.legend(fontsize=7, title=NO_CURVES, title_fontsize=6)
+        ax.legend(fontsize=7, loc="best")
+    _note(fig, NO_CURVES, STARS)
     return {"png": _save(fig, out, "figure12"), "curves": data}
+
+
+FIG13_FIT_FROM = 1e-5  # m^2/s: the exponent is fitted over nu >= this (the paper's range)
+
+
+def power_law_exponent(nu, gap):
+    """(p, its standard error) of the least-squares line log gap = p log nu + c. The residuals
+    are the curve's departure from a pure power law (the model has no noise): the error says how
+    far p moves with the range fitted over, not a statistical uncertainty."""
+    x, y = np.log(np.asarray(nu, float)), np.log(np.asarray(gap, float))
+    (p, c) = np.polyfit(x, y, 1)
+    dof = len(x) - 2
+    if dof < 1:
+        return float(p), None
+    residual = float(np.sum((y - (p * x + c)) ** 2)) / dof
+    return float(p), math.sqrt(residual / float(np.sum((x - x.mean()) ** 2)))
 
 
 def figure_13(out, nz=100, nus=None):
     """t_stop(nu = 0) / t_stop(nu) against nu (log scale), linear profile; fitted exponent of
-    t_stop(0) - t_stop(nu) ~ nu^p for each slope (the paper reads p close to 1/4)."""
+    t_stop(0) - t_stop(nu) ~ nu^p for each slope (the paper reads p close to 1/4), stated in the
+    legend and returned (``exponents``) from the same runs that are drawn."""
     plt = _plt()
     nus = np.geomspace(1e-6, 1e-3, 10) if nus is None else np.asarray(nus)
     fig, ax = plt.subplots(figsize=(5.5, 4), constrained_layout=True)
-    data = {"nu": nus.tolist()}
+    data = {"nu": nus.tolist(), "exponent_fitted_over_nu_from": FIG13_FIT_FROM}
+    exponents = {}
     for k, theta in enumerate(SLOPES):
         t0 = float(analytic.stopping_time(_scene(theta)))
         stops = np.array([float(simulate(_scene(theta, nu=float(nu)), nz=nz).t_stop)
                           for nu in nus])
-        fit = nus >= 1e-5
-        p = float(np.polyfit(np.log(nus[fit]), np.log(t0 - stops[fit]), 1)[0])
+        fit = nus >= FIG13_FIT_FROM
+        p, se = power_law_exponent(nus[fit], t0 - stops[fit])
+        exponents[f"{theta:g}"] = {"p": p, "stderr": se}
         data[f"{theta:g}"] = {"t_stop_inviscid": t0, "t_stop": stops.tolist(),
-                              "ratio": (t0 / stops).tolist(), "exponent_1e-5_1e-3": p}
+                              "ratio": (t0 / stops).tolist(), "exponent_1e-5_1e-3": p,
+                              "exponent_stderr": se}
+        shown = f"{p:.3f}" + ("" if se is None else f" ± {se:.3f}")
         ax.semilogx(nus, t0 / stops, "o-", color=f"C{k}",
-                    label=f"θ = {theta:g}°: t0 − t ∝ ν^{p:.2f}")
+                    label=f"θ = {theta:g}°: t0 − t ∝ ν^p, p = {shown}")
     ax.set_xlabel("ν [m²/s]")
     ax.set_ylabel("t_stop(ν=0) / t_stop(ν)")
-    ax.set_title("Fig. 13 (exponent fitted over ν ≥ 1e-5)", fontsize=10)
-    ax.legend(fontsize=8)
-    return {"png": _save(fig, out, "figure13"), **data}
+    ax.set_title(f"Fig. 13: p fitted over ν ≥ {FIG13_FIT_FROM:g} m²/s (± its standard error)",
+                 fontsize=9)
+    ax.legend(fontsize=8, loc="best")
+    return {"png": _save(fig, out, "figure13"), **data, "exponents": exponents}
 
 
 def table_1(out, nz=200):
@@ -204,16 +255,18 @@ def figure_14(out, nz=200):
     """b(t) with the mu(I) rheology (section 4.5, mu2 = tan 28 deg), linear profile."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5.5, 4), constrained_layout=True)
-    data = {}
+    data, sols = {}, []
     for k, theta in enumerate(SLOPES):
         sol = simulate(_scene(theta, rheology=MuI()), nz=nz)
+        sols.append(sol)
         data[f"{theta:g}"] = _curve(sol)
         ax.plot(sol.t, sol.b, color=f"C{k}", label=f"θ = {theta:g}°")
-    _experimental_stops(ax)
+    _time_axis(ax, sols, _experimental_stops(ax))
     ax.set_title("Fig. 14: μ(I), μ2 = tan 28°", fontsize=10)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("b [m]")
-    ax.legend(fontsize=8, title=NO_CURVES, title_fontsize=7)
+    ax.legend(fontsize=8, loc="best")
+    _note(fig, NO_CURVES, STARS)
     return {"png": _save(fig, out, "figure14"), "curves": data}
 
 
@@ -225,9 +278,9 @@ def figure_15(out, nz=200):
     for ax, theta in zip(axes, (19.0, 24.0), strict=True):
         sol = simulate(_scene(theta, rheology=MuI()), nz=nz, snapshots=SNAPSHOTS[theta])
         data[f"{theta:g}"] = _profiles_panel(ax, sol, f"Fig. 15: μ(I), θ = {theta:g}°")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="best")
     axes[0].set_ylabel("Z [m]")
-    axes[0].text(0.02, 0.98, NO_CURVES, transform=axes[0].transAxes, fontsize=7, va="top")
+    _note(fig, NO_CURVES)
     return {"png": _save(fig, out, "figure15"), "profiles": data}
 
 
@@ -235,21 +288,24 @@ def figure_16(out, nz=200):
     """22 deg: inviscid, constant nu = 5e-5 and mu(I): b(t) and U(Z) at t = 0.5 s."""
     plt = _plt()
     fig, (ax_b, ax_u) = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
-    data = {}
+    data, sols = {}, []
     cases = (("inviscid", Inviscid()), ("constant ν = 5e-5", ConstantViscosity(5e-5)),
              ("μ(I)", MuI()))
     for k, (label, rheology) in enumerate(cases):
         sol = simulate(_scene(22.0, rheology=rheology), nz=nz, snapshots=(0.5,))
+        sols.append(sol)
         data[label] = {**_curve(sol), "Z": np.asarray(sol.Z).tolist(),
                        "U_0.5": np.asarray(sol.U[0]).tolist()}
         ax_b.plot(sol.t, sol.b, color=f"C{k}", label=label)
         ax_u.plot(sol.U[0], sol.Z, color=f"C{k}", label=label)
     ax_b.plot(paper.TABLE1_EXPERIMENT_T_STOP[22.0], 0.02, "k*", ms=9,
               label="experiment t_stop (Table 1)")
+    _time_axis(ax_b, sols, (paper.TABLE1_EXPERIMENT_T_STOP[22.0],))
     ax_b.set(xlabel="t [s]", ylabel="b [m]", title="Fig. 16 (left): θ = 22°")
     ax_u.set(xlabel="U [m/s]", ylabel="Z [m]", title="Fig. 16 (right): t = 0.5 s")
-    ax_b.legend(fontsize=8, title=NO_CURVES, title_fontsize=7)
-    ax_u.legend(fontsize=8)
+    ax_b.legend(fontsize=8, loc="best")
+    ax_u.legend(fontsize=8, loc="best")
+    _note(fig, NO_CURVES)
     return {"png": _save(fig, out, "figure16"), "cases": data}
 
 
@@ -272,11 +328,17 @@ def select(only):
     return tuple(dict.fromkeys(picked))
 
 
-def make_all(out, log=print, names=None):
-    """The figures ``names`` (default: all) into ``out``; returns {name: numbers}."""
+def make_all(out, names=None, progress=None):
+    """The figures ``names`` (default: all) into ``out``; returns {name: numbers}. progress: a
+    line per figure (its time, the elapsed time, the time left at the mean rate so far)."""
     pathlib.Path(out).mkdir(parents=True, exist_ok=True)
+    names = tuple(names or ALL)
+    timing = Progress(len(names), "figure")
     results = {}
-    for name in names or ALL:
-        log(f"jaxflow figures: {name} ...")
+    for name in names:
+        start = time.perf_counter()
         results[name] = ALL[name](out)
+        if progress is not None:
+            progress(timing.line("jaxflow figures", f"{name} in "
+                                 f"{time.perf_counter() - start:.1f} s"))
     return results

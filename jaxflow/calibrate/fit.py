@@ -172,14 +172,16 @@ def lbfgs_step(opt, objective):
 
 
 def descend(step, physical, x, state, reinit, *, names, steps, tolerance, history, previous,
-            log, label="", prefix="jaxflow calibrate", save=None, fail=None, fitted=None):
+            log, label="", prefix="jaxflow calibrate", save=None, fail=None, fitted=None,
+            progress=None):
     """L-BFGS steps from x until convergence (module docstring) or ``steps`` in all; appends
     {step, misfit, parameters} to ``history`` and returns (x, state, converged).
 
     physical: x -> the values of the parameters ``names`` (numpy); fitted: the names of x's
     entries (default ``names``); reinit: x -> a fresh optimiser state (the restart off a bound);
     save(x, state, step, history) after each step; fail(k, x_before, p, value, gnorm) raises for
-    a value, gradient or point that is not finite."""
+    a value, gradient or point that is not finite; progress(line, step): the step's line with
+    its timing added (:mod:`jaxflow._progress`)."""
     fitted = names if fitted is None else fitted
     converged = False
     for k in range(len(history), steps):
@@ -193,7 +195,8 @@ def descend(step, physical, x, state, reinit, *, names, steps, tolerance, histor
         history.append({"step": k + 1, "misfit": value,
                         "parameters": dict(zip(names, p.tolist(), strict=True))})
         shown = ", ".join(f"{n} = {v:.6g}" for n, v in zip(names, p, strict=True))
-        log(f"{label}step {k + 1:4d}/{steps}  misfit {value:.6g}  {shown}  |grad| {gnorm:.2e}")
+        line = f"{label}step {k + 1:4d}/{steps}  misfit {value:.6g}  {shown}  |grad| {gnorm:.2e}"
+        log(line if progress is None else progress(line, k + 1))
         if save is not None:
             save(x, state, k + 1, history)
         change = abs(previous - value) / max(abs(previous), 1e-300)
@@ -246,8 +249,12 @@ def _start_point(misfit, log):
 
 @x64
 def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_every=1,
-              economical=True):
+              economical=True, progress=None):
     """Fit ``campaign``; returns the JSON-ready record (and writes it to ``json_path``).
+
+    progress: a :class:`jaxflow._progress.Progress` of optimiser steps, or None; each step's
+    line then ends with the step count over all starts (at most ``steps`` per start), the
+    elapsed time and the time left at most.
 
     economical: simulate each slope only as far as its data need (see
     :class:`~jaxflow.calibrate.model.Misfit`); False only to measure what that saves.
@@ -320,11 +327,20 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
                 _save_checkpoint(checkpoint, x, state, done, history, stamp,
                                  spent + time.perf_counter() - start, runs)
 
+        timed = None
+        if progress is not None:  # steps of the finished starts, then at most steps per start
+            before = sum(len(run["history"]) for run in runs)
+            at_most = before + campaign.steps * (len(xs) - i)
+
+            def timed(line, k, before=before, at_most=at_most):
+                return (f"{line}  [step {before + k} of at most {at_most}; "
+                        f"{progress.tick(before + k, at_most)}]")
+
         x, state, converged = descend(
             step, physical, x, state, lambda x: _init(opt, x), names=names,
             steps=campaign.steps, tolerance=campaign.tolerance, history=history,
             previous=history[-1]["misfit"] if history else point["misfit"], log=log,
-            label=label, save=save, fail=fail)
+            label=label, save=save, fail=fail, progress=timed)
         runs.append({"start": i + 1, "from": point, "history": history,
                      "converged": converged})
         if checkpoint and i + 1 < len(xs):  # a kill from here resumes at the next start

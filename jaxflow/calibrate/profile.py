@@ -27,6 +27,7 @@ import numpy as np
 import optax
 
 from jaxflow._numerics import x64
+from jaxflow._progress import Progress
 from jaxflow._provenance import provenance
 from jaxflow._pytree import along
 from jaxflow.calibrate.campaign import UNITS
@@ -125,6 +126,8 @@ def profile(campaign, points=21, *, log=None, progress=None):
     returns the JSON-ready record (calibration/README.md). log: the summary and warnings;
     progress: a line per grid point (both None: quiet)."""
     log = log or (lambda msg: None)
+    fit_steps = (None if progress is None else
+                 Progress(campaign.steps * campaign.starts, "step", bound=True, warmup=True))
     progress = progress or (lambda msg: None)
     if not 3 <= points <= MAX_POINTS:
         raise ValueError(f"--points = {points} must be an integer in [3, {MAX_POINTS}]")
@@ -132,7 +135,7 @@ def profile(campaign, points=21, *, log=None, progress=None):
         raise ValueError(f"{campaign.path}: a profile minimises over the other parameters: "
                          "[optimizer] steps must be at least 1")
     start = time.perf_counter()
-    fit = calibrate(campaign, log=progress)
+    fit = calibrate(campaign, log=progress, progress=fit_steps)
     from jaxflow.calibrate.model import Misfit
 
     misfit = Misfit(campaign)
@@ -142,7 +145,7 @@ def profile(campaign, points=21, *, log=None, progress=None):
         x_best = np.clip(np.asarray(misfit.to_unconstrained(best)), -X_LIMIT, X_LIMIT)
     grids = [grid(misfit, k, points, best[k]) for k in range(len(names))]
     total, done = sum(len(g[0]) for g in grids), 0
-    profile_start = time.perf_counter()
+    timing = Progress(total, "point")
     opt = optax.lbfgs()
     linearised = jax.jit(misfit.jacobian_physical)
     value_only = jax.jit(misfit.value_physical)
@@ -170,10 +173,8 @@ def profile(campaign, points=21, *, log=None, progress=None):
                         misfit, linearised, step, physical_of, opt, y, v, campaign, name)
                 at[i] = p
                 done += 1
-                elapsed = time.perf_counter() - profile_start
                 progress(f"jaxflow profile: grid point {done}/{total}: {name} = {values[i]:.6g}"
-                         f", chi2 {chi2[i]:.6g}; elapsed {elapsed:.0f} s, about "
-                         f"{elapsed / done * (total - done):.0f} s left")
+                         f", chi2 {chi2[i]:.6g}; {timing.tick(done)}")
         profiles[name] = {"values": values.tolist(), "chi2": chi2.tolist()}
         paths[name] = {"others": {n: at[:, j].tolist() for j, n in enumerate(names) if j != k},
                        "converged": converged.tolist(), "others_on_a_bound": on_bound.tolist(),
