@@ -135,9 +135,10 @@ def build_parser():
             s.add_argument(p.flag, type=float, default=p.default, metavar=p.name.upper(),
                            help=f"{p.help} [{p.unit}] ({p.default:g})")
     s.add_argument("--source-file", metavar="PATH",
-                   help="a measured S(t): CSV with header t,S (s, m/s^2), linear between its "
-                        "points and held after the last; it replaces eq. (14) (side walls still "
-                        "add)")
+                   help="a measured S(t): two columns t,S (s, m/s^2; header t,S optional; "
+                        "commas, semicolons, tabs or spaces; unsorted rows sorted and rows at one "
+                        "t averaged, each with a warning), linear between its points and held "
+                        "after the last; it replaces eq. (14) (side walls still add)")
     s.add_argument("--json", metavar="PATH", help="write the results as JSON")
     s.add_argument("--plot", metavar="PATH", help="write b(t) and U(Z) as a PNG")
     s.add_argument("--csv", metavar="DIR", help="write b.csv (t,b) and U.csv (t,Z,U) into DIR")
@@ -208,11 +209,13 @@ def source_from_args(args):
     value (a front of amplitude 0, walls of friction 0 add nothing and are left out)."""
     from jaxflow import sources
 
-    if args.source_file:
-        from jaxflow.calibrate.data import read_two_columns
+    if args.source_file:  # read as a digitised curve: each fix-up (sorted, averaged) a warning
+        from jaxflow.calibrate.curves import CurveFormat, read_curve
 
-        t, S = read_two_columns(args.source_file, ("t", "S"), ((0.0, 1e4), (-1e3, 1e3)))
-        source = sources.Tabulated(times=t, values=S, quantity="S")
+        curve = read_curve(args.source_file, CurveFormat(kind="source"), args.h)
+        for note in curve.notes:
+            warn(note)
+        source = sources.Tabulated(times=curve.x, values=curve.y, quantity="S")
     else:
         source = sources.Friction()
     for term in OPTIONAL_TERMS:

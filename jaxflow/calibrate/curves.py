@@ -1,6 +1,7 @@
 """Digitised curves as they come: plain CSV or WebPlotDigitizer exports, in declared units.
 
-One curve file gives one observed curve, b(t) or U(Z), as two columns. What a digitiser leaves
+One curve file gives one observed curve, b(t) or U(Z), or a measured source S(t) (``jaxflow
+simulate --source-file``), as two columns. What a digitiser leaves
 behind is fixed up, and every fix-up is reported as one line naming the file (``Curve.notes``):
 columns separated by semicolons, tabs or spaces (decimal commas with semicolons or tabs), units
 other than SI (converted), points out of order (sorted by t or Z), several points at one t or Z
@@ -26,6 +27,7 @@ from jaxflow.calibrate.tomlcheck import read_text, show, show_path
 
 MAX_TIME = 1000.0  # s: anything later is out of range
 MAX_SPEED = 50.0  # m/s: likewise
+MAX_SOURCE = 1e3  # m/s^2: 100 g, a generous bound (eq. 14 gives at most a few g)
 # Digitiser clicks land a pixel or two past an axis or the curve's end: on a plot of the
 # physical range, 2% is 10 pixels of a 500-pixel axis, more than a careful click misses by
 # and less than a unit mistake (10x at least) would give
@@ -34,14 +36,14 @@ EXCERPT = 30  # characters of a data file quoted in a message: enough to see a w
 
 #: The columns of each kind of curve, the abscissa (the sort key) first, as a file has them
 #: by default.
-COLUMNS = {"interface": ("t", "b"), "velocity": ("Z", "U")}
+COLUMNS = {"interface": ("t", "b"), "velocity": ("Z", "U"), "source": ("t", "S")}
 FORMATS = ("csv", "wpd")
-KIND_OF = {"t": "time", "b": "length", "Z": "length", "U": "speed"}
+KIND_OF = {"t": "time", "b": "length", "Z": "length", "U": "speed", "S": "acceleration"}
 #: The power of ten of each unit in the SI unit (the first): 10^k of the unit make one SI unit.
 #: A value is converted on its decimal text, one rounding from the digits typed to the double
 #: (0.45 cm is the double nearest 0.0045 m; 0.45 / 100 in floats is 0.0045000000000000005).
 UNITS = {"time": {"s": 0, "ms": 3}, "length": {"m": 0, "cm": 2, "mm": 3},
-         "speed": {"m/s": 0, "cm/s": 2, "mm/s": 3}}
+         "speed": {"m/s": 0, "cm/s": 2, "mm/s": 3}, "acceleration": {"m/s^2": 0}}
 SI = {kind: next(iter(table)) for kind, table in UNITS.items()}
 #: Manifest keys of an [[interface]] or [[velocity]] entry that describe its file.
 FILE_KEYS = ("format", "dataset", "columns", "units")
@@ -127,7 +129,8 @@ def curve_format(toml, item, kind, at=0) -> CurveFormat:
 
 
 def read_curve(path, fmt: CurveFormat, h) -> Curve:
-    """Read, check and fix up one curve file; ``h`` [m] bounds b and Z. See the module doc."""
+    """Read, check and fix up one curve file; ``h`` [m] bounds b and Z (unused for a source).
+    See the module doc."""
     path = pathlib.Path(path)
     name = show_path(path)
     lines = _content_lines(read_text(path))
@@ -352,6 +355,8 @@ def _valid_range(q, h):
         return 0.0, h
     if q == "t":
         return 0.0, MAX_TIME
+    if q == "S":
+        return -MAX_SOURCE, MAX_SOURCE
     return -MAX_SPEED, MAX_SPEED
 
 
@@ -359,7 +364,7 @@ def _check_range(q, v, lines, fmt, h, name, where):
     """Notes for the values of ``q`` clipped to their edge; ValueError for one beyond the slack.
 
     b and Z may pass 0 or h by OVERSHOOT h; t may precede 0 by OVERSHOOT times the file's last
-    time; U and late times have no physical edge to snap to, only a plausible range.
+    time; U, S and late times have no physical edge to snap to, only a plausible range.
     """
     unit = fmt.unit(q)
     per = 10.0**UNITS[KIND_OF[q]][unit]

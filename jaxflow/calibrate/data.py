@@ -18,14 +18,13 @@ import re
 import numpy as np
 
 from jaxflow.calibrate.curves import (
-    EXCERPT,
     FILE_KEYS,
     MAX_SPEED,
     MAX_TIME,
     curve_format,
     read_curve,
 )
-from jaxflow.calibrate.tomlcheck import SHOWN, Located, read_text, show, show_path
+from jaxflow.calibrate.tomlcheck import SHOWN, Located, show, show_path
 from jaxflow.sources import OPTIONAL_TERMS
 
 SOURCE_PARAMETERS = {p.name: p for term in OPTIONAL_TERMS for p in term.parameters}
@@ -102,57 +101,6 @@ class Dataset:
     def n_observations(self):
         return (sum(len(o.t) for o in self.interface) + sum(len(o.Z) for o in self.velocity)
                 + len(self.stopping_time))
-
-
-def read_two_columns(path, header, ranges):
-    """Rows of a CSV with the given two-name header; ``ranges`` = ((lo, hi), (lo, hi)).
-
-    Blank lines and lines starting with # are skipped. Each value must be finite and in range,
-    and the first column must increase. The strict reader of ``jaxflow simulate --source-file``;
-    a data set's curves are read by :func:`jaxflow.calibrate.curves.read_curve`.
-    """
-    path = pathlib.Path(path)
-    name_ = show_path(path)
-    rows, seen_header = [], False
-    # universal newlines, as open() reads text: a line break in any editor is one here too
-    for number, raw in enumerate(re.split(r"\r\n|\r|\n", read_text(path)), start=1):
-        line = raw.strip()
-        if not line or line.startswith("#"):
-            continue
-        cells = [c.strip() for c in line.split(",")]
-        if not seen_header:
-            if [c.lower() for c in cells] != [name.lower() for name in header]:
-                raise ValueError(f"{name_}:{number}: header must be '{','.join(header)}', found "
-                                 f"{show(line, EXCERPT)} (add a header line to a digitiser "
-                                 "export)")
-            seen_header = True
-            continue
-        if len(cells) != 2:
-            raise ValueError(f"{name_}:{number}: expected 2 values, found {len(cells)}")
-        values = []
-        for name, cell, (lo, hi) in zip(header, cells, ranges, strict=True):
-            try:
-                v = float(cell)
-            except ValueError:
-                raise ValueError(f"{name_}:{number}: {name} = {show(cell, EXCERPT)} is not a "
-                                 "number") from None
-            if not math.isfinite(v):
-                raise ValueError(f"{name_}:{number}: {name} = {_cut(cell)} is not finite; "
-                                 f"valid range [{lo:g}, {hi:g}]")
-            if not lo <= v <= hi:
-                raise ValueError(f"{name_}:{number}: {name} = {v:g} is outside [{lo:g}, {hi:g}] "
-                                 "(check the units: s, m, m/s)")
-            values.append(v)
-        if rows and values[0] <= rows[-1][0]:
-            raise ValueError(f"{name_}:{number}: {header[0]} = {values[0]:g} does not increase "
-                             f"(previous {rows[-1][0]:g})")
-        rows.append(values)
-    if not seen_header:
-        raise ValueError(f"{name_}: empty file, header '{','.join(header)}' expected")
-    if not rows:
-        raise ValueError(f"{name_}: no data rows after the header")
-    data = np.asarray(rows, dtype=float)
-    return data[:, 0], data[:, 1]
 
 
 def _cut(text, limit=SHOWN):
