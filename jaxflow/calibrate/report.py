@@ -38,6 +38,20 @@ def read_record(path, campaign):
     return record
 
 
+AFTER_STOP = 0.1  # the time axis ends this fraction after the last stop or observation shown
+
+
+def _time_axis(ax, sols, group):
+    """End the b(t) axis a little after the latest of the models' stops, the observation times
+    and the observed stops (with their sigma); at the runs' end when a model does not stop."""
+    stops = [float(sol.t_stop) for sol in sols]
+    if not all(math.isfinite(t) for t in stops):
+        return
+    shown = [*stops, *(float(np.max(o.t)) for o in group["interface"]),
+             *(o.value + o.sigma for o in group["stops"])]
+    ax.set_xlim(0.0, (1.0 + AFTER_STOP) * max(shown))
+
+
 def plot_fit(misfit, record, path):
     """b(t) and U(Z): data with one-sigma bars, the fitted model and the initial guess."""
     import matplotlib
@@ -66,7 +80,8 @@ def plot_fit(misfit, record, path):
             ax_b.errorbar([o.value], [float(sols[0].Z[-1])], xerr=o.sigma, fmt="*", ms=10,
                           color="C3", label=f"{label}: t_stop")
         ax_b.set(xlabel="t [s]", ylabel="b [m]", title=f"θ = {theta:g}°")
-        ax_b.legend(fontsize=7)
+        _time_axis(ax_b, sols, g)
+        ax_b.legend(fontsize=7, loc="best")
         if g["velocity"]:
             for k, o in enumerate(g["velocity"]):
                 i = times.index(o.time)
@@ -74,10 +89,13 @@ def plot_fit(misfit, record, path):
                               label=f"{label}, t = {o.time:g} s")
                 ax_u.plot(np.asarray(sols[0].U[i]), sols[0].Z, "-", color=f"C{k + 1}")
             ax_u.set(xlabel="U [m/s]", ylabel="Z [m]", title=f"θ = {theta:g}°: U(Z), model —")
-            ax_u.legend(fontsize=7)
+            ax_u.legend(fontsize=7, loc="best")
         else:
             ax_u.axis("off")
-    shown = ", ".join(f"{n} = {v:.4g}" for n, v in zip(names, fitted, strict=True))
+    errors = record.get("uncertainty") or {}
+    shown = ", ".join(f"{n} = {v:.4g}" + (f" ± {errors[n]:.2g}" if errors.get(n) is not None
+                                           else "")
+                      for n, v in zip(names, fitted, strict=True))
     fig.suptitle(f"{misfit.campaign.dataset.name}: {shown}; misfit {record['misfit']:.4g}",
                  fontsize=10)
     fig.savefig(path, dpi=100, format="png")
