@@ -65,3 +65,17 @@ def test_time_axes_end_a_little_after_the_last_stop_shown():
     figures._time_axis(ax, [run(0.5), run(float("inf"))])  # one never stops: the whole run
     assert ax.get_xlim() == pytest.approx((0.0, 3.0), abs=1e-15)
     plt.close(fig)
+
+
+@pytest.mark.parametrize("value, error, shown", [
+    (26.50018420294566, 0.004019735822786298, "26.5002 ± 0.0040"),  # wpd_twin's delta
+    (3.037814318526722e-05, 1.959000436778431e-07, "3.038e-05 ± 2.0e-07"),  # and its nu
+    (25.0, 0.28, "25.00 ± 0.28"),
+    (1e-5, 1e-5, "1.0e-05 ± 1.0e-05"),  # an error as large as the value
+    (28.0044, None, "28"),  # no error (a singular J^T J): the value alone, 4 digits
+    (28.0044, float("inf"), "28"),
+])
+def test_a_fitted_value_is_shown_with_its_error_to_matching_digits(value, error, shown):
+    from jaxflow.calibrate.report import with_error
+
+    assert with_error(value, error) == shown

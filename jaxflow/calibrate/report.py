@@ -38,6 +38,19 @@ def read_record(path, campaign):
     return record
 
 
+def with_error(value, error):
+    """"value ± error", the value to the digit of the error's second significant one (26.5002 ±
+    0.0040, 3.038e-05 ± 2.0e-07); the value alone (4 digits) when there is no finite error."""
+    if error is None or not (math.isfinite(error) and error > 0 and math.isfinite(value)):
+        return f"{value:.4g}"
+    k_error = math.floor(math.log10(error))
+    k_value = math.floor(math.log10(abs(value))) if value != 0 else k_error
+    if -3 <= k_value < 4:
+        digits = max(0, 1 - k_error)
+        return f"{value:.{digits}f} ± {error:.{digits}f}"
+    return f"{value:.{max(0, k_value - k_error + 1)}e} ± {error:.1e}"
+
+
 AFTER_STOP = 0.1  # the time axis ends this fraction after the last stop or observation shown
 
 
@@ -63,14 +76,16 @@ def plot_fit(misfit, record, path):
     fitted = [record["parameters"][n] for n in names]
     start = [record["initial"]["parameters"][n] for n in names]
     slopes = misfit.campaign.dataset.slopes
-    fig, axes = plt.subplots(len(slopes), 2, figsize=(10, 3.2 * len(slopes)), squeeze=False,
-                             constrained_layout=True)
+    profiles = any(g["velocity"] for g in misfit.groups)  # else no U(Z) column at all
+    fig, axes = plt.subplots(len(slopes), 1 + profiles, figsize=(10 if profiles else 7,
+                                                                  3.2 * len(slopes)),
+                             squeeze=False, constrained_layout=True)
     label = "synthetic data" if misfit.campaign.dataset.synthetic else "data"
     for row, g in zip(axes, misfit.groups, strict=True):
         theta = g["theta"]
         times = tuple(sorted({o.time for o in g["velocity"]}))
         sols = [misfit.simulate(theta, v, snapshots=times or None) for v in (fitted, start)]
-        ax_b, ax_u = row
+        ax_b, ax_u = row[0], (row[1] if profiles else None)
         for sol, style, what in ((sols[0], "-", "fitted"), (sols[1], ":", "initial")):
             ax_b.plot(sol.t, sol.b, style, color="C0" if what == "fitted" else "0.5",
                       label=f"model, {what}")
@@ -90,11 +105,10 @@ def plot_fit(misfit, record, path):
                 ax_u.plot(np.asarray(sols[0].U[i]), sols[0].Z, "-", color=f"C{k + 1}")
             ax_u.set(xlabel="U [m/s]", ylabel="Z [m]", title=f"θ = {theta:g}°: U(Z), model —")
             ax_u.legend(fontsize=7, loc="best")
-        else:
+        elif ax_u is not None:  # a slope without profiles among slopes with some
             ax_u.axis("off")
     errors = record.get("uncertainty") or {}
-    shown = ", ".join(f"{n} = {v:.4g}" + (f" ± {errors[n]:.2g}" if errors.get(n) is not None
-                                           else "")
+    shown = ", ".join(f"{n} = {with_error(v, errors.get(n))}"
                       for n, v in zip(names, fitted, strict=True))
     fig.suptitle(f"{misfit.campaign.dataset.name}: {shown}; misfit {record['misfit']:.4g}",
                  fontsize=10)
