@@ -19,6 +19,7 @@ import tempfile
 import time
 
 from jaxflow._files import check_outputs, clean_stale, commit, staged, staging_prefix
+from jaxflow._progress import Progress, wanted
 from jaxflow._provenance import provenance
 from jaxflow.sources import OPTIONAL_TERMS
 
@@ -134,9 +135,10 @@ def build_parser():
             s.add_argument(p.flag, type=float, default=p.default, metavar=p.name.upper(),
                            help=f"{p.help} [{p.unit}] ({p.default:g})")
     s.add_argument("--source-file", metavar="PATH",
-                   help="a measured S(t): CSV with header t,S (s, m/s^2), linear between its "
-                        "points and held after the last; it replaces eq. (14) (side walls still "
-                        "add)")
+                   help="a measured S(t): two columns t,S (s, m/s^2; header t,S optional; "
+                        "commas, semicolons, tabs or spaces; unsorted rows sorted and rows at one "
+                        "t averaged, each with a warning), linear between its points and held "
+                        "after the last; it replaces eq. (14) (side walls still add)")
     s.add_argument("--json", metavar="PATH", help="write the results as JSON")
     s.add_argument("--plot", metavar="PATH", help="write b(t) and U(Z) as a PNG")
     s.add_argument("--csv", metavar="DIR", help="write b.csv (t,b) and U.csv (t,Z,U) into DIR")
@@ -152,6 +154,9 @@ def build_parser():
                    help="continue a killed run from its last saved step")
     c.add_argument("--plot-only", action="store_true",
                    help="redraw the plot from the record at --json (after a kill while plotting)")
+    c.add_argument("--progress", action="store_true",
+                   help="elapsed time and time left on each step's line even when stderr is not "
+                        "a terminal")
     c.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     pr = sub.add_parser("profile", help="profile likelihoods of a campaign's free parameters: "
                         "chi2 minimised over the others along a grid of each")
@@ -169,6 +174,9 @@ def build_parser():
     f.add_argument("--out", default="figures", help="output folder (figures)")
     f.add_argument("--only", metavar="LIST",
                    help="some of them: figure numbers or table1, e.g. 5,13 (default: all)")
+    f.add_argument("--progress", action="store_true",
+                   help="a line per figure (elapsed, time left) on stderr even when it is not a "
+                        "terminal")
     f.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     b = sub.add_parser("bench", help="time a forward run and a gradient against a C loop")
     b.add_argument("--quick", action="store_true", help="fewer repetitions (under a minute)")
@@ -201,11 +209,13 @@ def source_from_args(args):
     value (a front of amplitude 0, walls of friction 0 add nothing and are left out)."""
     from jaxflow import sources
 
-    if args.source_file:
-        from jaxflow.calibrate.data import read_two_columns
+    if args.source_file:  # read as a digitised curve: each fix-up (sorted, averaged) a warning
+        from jaxflow.calibrate.curves import CurveFormat, read_curve
 
-        t, S = read_two_columns(args.source_file, ("t", "S"), ((0.0, 1e4), (-1e3, 1e3)))
-        source = sources.Tabulated(times=t, values=S, quantity="S")
+        curve = read_curve(args.source_file, CurveFormat(kind="source"), args.h)
+        for note in curve.notes:
+            warn(note)
+        source = sources.Tabulated(times=curve.x, values=curve.y, quantity="S")
     else:
         source = sources.Friction()
     for term in OPTIONAL_TERMS:
@@ -349,7 +359,10 @@ def run_calibrate(args, log):
         check_outputs([(json_option, json_path), ("checkpoint", checkpoint_path(json_path)),
                        (plot_option, plot_path)], inputs)
         try:
-            record = calibrate(campaign, json_path=json_path, resume=args.resume, log=log)
+            timing = (Progress(campaign.steps * campaign.starts, "step", bound=True,
+                               warmup=True) if wanted(args) else None)
+            record = calibrate(campaign, json_path=json_path, resume=args.resume, log=log,
+                               progress=timing)
         except KeyboardInterrupt:
             kept = checkpoint_path(json_path)
             raise Interrupted(f"interrupted; {kept} keeps the last finished step: continue with "
@@ -396,9 +409,8 @@ def run_profile(args, log):
     check_outputs([("--json" if args.json is not None else "--json (default)", json_path),
                    ("--plot" if args.plot is not None else "--plot (default: next to --json)",
                     plot_path)], inputs)
-    verbose = not args.quiet and (args.progress or sys.stderr.isatty())
     record = profile(campaign, args.points, log=lambda msg: print(msg, file=sys.stderr),
-                     progress=log if verbose else None)
+                     progress=log if wanted(args) else None)
     pending = []
     try:
         pending.append((staged(json_path, lambda tmp: _dump_json(record, tmp)), json_path))
@@ -439,7 +451,7 @@ def run_figures(args, log):
         raise ValueError(f"--out = {args.out!r}: cannot create it ({err.strerror})") from None
     start = time.perf_counter()
     try:
-        results = make_all(stage, log, names)
+        results = make_all(stage, names, progress=log if wanted(args) else None)
         for record in results.values():
             record["png"] = os.path.join(out, os.path.basename(record["png"]))
         _dump_json({"source": "jaxflow figures: model curves recomputed; experimental values "
