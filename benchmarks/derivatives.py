@@ -81,7 +81,7 @@ def cases():
     def mu_i_t_stop(nz):
         def scene(mu2_deg):
             return jf.Scene.from_degrees(22.0, rheology=jf.MuI(mu2=jnp.tan(jnp.radians(mu2_deg))))
-        plan = jf.plan(scene(27.5), nz=nz, t_end=1.5)
+        plan = jf.plan(scene(28.5), nz=nz, t_end=1.5)  # the largest viscosity of the window
         f = lambda m: jf.simulate(scene(m), plan=plan).t_stop  # noqa: E731
         return f, 28.0, 0.25, 4, plan.dt
 
