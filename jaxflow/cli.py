@@ -1,4 +1,4 @@
-"""Command line: ``jaxflow simulate | calibrate | profile | figures | bench``.
+"""Command line: ``jaxflow simulate | calibrate | profile | sample | figures | bench``.
 
 Errors in the input end the program with exit code 2 and one line naming the parameter, its value
 and the valid range; no output file is written unless the whole run succeeded (files are written
@@ -165,6 +165,22 @@ def build_parser():
     pr.add_argument("--progress", action="store_true",
                     help="a line per grid point on stderr even when it is not a terminal")
     pr.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    sa = sub.add_parser("sample", help="posterior of a campaign's free parameters by NUTS "
+                        "(BlackJAX: pip install \".[bayes]\")")
+    sa.add_argument("campaign", help="campaign file, see calibration/README.md")
+    sa.add_argument("--json", metavar="PATH",
+                    help="posterior record (default: results/<campaign name>_sample.json)")
+    sa.add_argument("--plot", metavar="PATH", help="corner plot (default: next to --json)")
+    sa.add_argument("--chains", type=int, default=4, help="chains, run at once (4)")
+    sa.add_argument("--draws", type=int, default=1000, help="draws per chain (1000)")
+    sa.add_argument("--warmup", type=int, default=1000,
+                    help="window-adaptation steps per chain (1000)")
+    sa.add_argument("--seed", type=int, default=0, help="random seed (0)")
+    sa.add_argument("--from", dest="from_fit", metavar="FIT.json",
+                    help="start from this fit record of the campaign instead of fitting first")
+    sa.add_argument("--progress", action="store_true",
+                    help="progress lines on stderr even when it is not a terminal")
+    sa.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     f = sub.add_parser("figures", help="recompute the paper's Figures 5, 10-16 and Table 1")
     f.add_argument("--out", default="figures", help="output folder (figures)")
     f.add_argument("--only", metavar="LIST",
@@ -418,6 +434,59 @@ def run_profile(args, log):
     return 0
 
 
+def run_sample(args, log):
+    from jaxflow.calibrate.sample import require_blackjax
+
+    require_blackjax()  # before any work
+    from jaxflow.calibrate import load_campaign
+    from jaxflow.calibrate.report import read_record
+    from jaxflow.calibrate.sample import plot_corner, sample
+
+    for option, value, low in (("--chains", args.chains, 1), ("--draws", args.draws, 4),
+                               ("--warmup", args.warmup, 10)):
+        if not low <= value <= 10**6:
+            raise ValueError(f"{option} = {value} must be an integer in [{low}, 1000000]")
+    if not 0 <= args.seed < 2**63:
+        raise ValueError(f"--seed = {args.seed} must be an integer in [0, 2^63)")
+    campaign = load_campaign(args.campaign)
+    stem = os.path.splitext(os.path.basename(args.campaign))[0]
+    json_path = (args.json if args.json is not None
+                 else os.path.join("results", f"{stem}_sample.json"))
+    plot_path = (args.plot if args.plot is not None
+                 else os.path.splitext(json_path)[0] + ".png")
+    inputs = [("campaign", args.campaign),
+              *(("data set file", path) for path in campaign.dataset.files)]
+    if args.from_fit is not None:
+        inputs.append(("--from", args.from_fit))
+    check_outputs([("--json" if args.json is not None else "--json (default)", json_path),
+                   ("--plot" if args.plot is not None else "--plot (default: next to --json)",
+                    plot_path)], inputs)
+    fit = None
+    if args.from_fit is not None:
+        fit = read_record(args.from_fit, campaign, option="--from")
+    verbose = not args.quiet and (args.progress or sys.stderr.isatty())
+    record = sample(campaign, chains=args.chains, draws=args.draws, warmup=args.warmup,
+                    seed=args.seed, fit=fit, log=lambda msg: print(msg, file=sys.stderr),
+                    progress=log if verbose else None)
+    pending = []
+    try:
+        pending.append((staged(json_path, lambda tmp: _dump_json(record, tmp)), json_path))
+        pending.append((staged(plot_path, lambda tmp: plot_corner(record, tmp)), plot_path))
+        for tmp, final in pending:
+            commit(tmp, final)
+    except BaseException:
+        for tmp, _ in pending:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        raise
+    shown = "; ".join(
+        f"{n}: {p['q50']:.4g} [{p['q05']:.4g}, {p['q95']:.4g}] {record['units'][n]} (R-hat "
+        f"{p['rhat']:.3f}, ESS {p['ess_bulk']:.0f})" for n, p in record["parameters"].items())
+    log(f"jaxflow sample: median [90%]: {shown}; {record['divergences']} divergences; "
+        f"{record['wall_time_s']:.0f} s; wrote {json_path} and {plot_path}")
+    return 0
+
+
 def _end(value):
     return "open" if value is None else f"{value:.4g}"
 
@@ -531,6 +600,8 @@ def _main(argv):
             return run_calibrate(args, log)
         if args.command == "profile":
             return run_profile(args, log)
+        if args.command == "sample":
+            return run_sample(args, log)
         if args.command == "bench":
             return run_bench(args, log)
         return run_simulate(args, log)

@@ -42,6 +42,9 @@ class FreeParameter:
     low: float
     high: float
     meta: Parameter = None
+    #: ("uniform",): uniform in the fitted variable (log-uniform for nu); ("normal", mean, sd):
+    #: a Gaussian in physical units; both truncated to the bounds (jaxflow sample)
+    prior: tuple = ("uniform",)
 
     @property
     def record(self):
@@ -142,7 +145,7 @@ def load_campaign(path) -> Campaign:
         line = toml.line_of(name) or 1  # 1-based; searches below start at that line
         if not isinstance(spec, dict):
             toml.fail(name, f"{name} must be {{ initial = ..., bounds = [low, high] }}")
-        toml.check_keys(spec, ("initial", "bounds"), f"parameter {name}", line - 1)
+        toml.check_keys(spec, ("initial", "bounds", "prior"), f"parameter {name}", line - 1)
         bounds = spec.get("bounds")
         values = ([finite_number(v) for v in bounds]
                   if isinstance(bounds, list) and len(bounds) == 2 else [None])
@@ -167,7 +170,8 @@ def load_campaign(path) -> Campaign:
         if name in fixed:  # reported at the [fixed] line
             toml.fail(name, f"{name} is both free ([parameters]) and fixed ([fixed])",
                       (toml.line_of("fixed") or 1) - 1)
-        free.append(FreeParameter(name, initial, low, high, meta))
+        prior = _prior(toml, name, spec.get("prior", "uniform"), low, high, meta.unit)
+        free.append(FreeParameter(name, initial, low, high, meta, prior))
 
     optimizer = toml.table(doc, "optimizer", "the campaign file")
     toml.check_keys(optimizer, ("steps", "tolerance", "starts", "seed"), "[optimizer]")
@@ -189,6 +193,25 @@ def load_campaign(path) -> Campaign:
     _check_friction(toml, campaign)
     _check_plans(toml, campaign)
     return campaign
+
+
+def _prior(toml, name, spec, low, high, unit):
+    """("uniform",) or ("normal", mean, sd) from a parameter's ``prior`` (jaxflow sample)."""
+    if spec == "uniform":
+        return ("uniform",)
+    pair = spec.get("normal") if isinstance(spec, dict) and list(spec) == ["normal"] else None
+    values = ([finite_number(v) for v in pair] if isinstance(pair, list) and len(pair) == 2
+              else [None])
+    if None in values:
+        toml.fail(name, f"{name}: prior = {show(spec)} must be \"uniform\" or "
+                  "{ normal = [mean, sd] } (two finite numbers, physical units)")
+    mean, sd = values
+    if not sd > 0.0:
+        toml.fail(name, f"{name}: prior normal sd = {sd:g} {unit} must be > 0")
+    if not low <= mean <= high:
+        toml.fail(name, f"{name}: prior normal mean = {mean:g} {unit} must lie within its "
+                  f"bounds [{low:g}, {high:g}]")
+    return ("normal", mean, sd)
 
 
 def _check_data_below(toml, dataset, h):

@@ -9,7 +9,7 @@ import pathlib
 import numpy as np
 
 
-def read_record(path, campaign):
+def read_record(path, campaign, option="--plot-only"):
     """The fit record at ``path`` (as :func:`~jaxflow.calibrate.fit.calibrate` writes it), checked
     to hold finite parameters and misfit for ``campaign``'s free parameters; a one-line
     ValueError naming the file otherwise."""
@@ -17,10 +17,10 @@ def read_record(path, campaign):
     try:
         record = json.loads(pathlib.Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise ValueError(f"--plot-only: {shown}: no record; run the fit first") from None
+        raise ValueError(f"{option}: {shown}: no record; run the fit first") from None
     except (OSError, UnicodeDecodeError, ValueError) as err:
         reason = getattr(err, "strerror", None) or " ".join(str(err).split())[:80]
-        raise ValueError(f"--plot-only: {shown}: not a fit record ({reason})") from None
+        raise ValueError(f"{option}: {shown}: not a fit record ({reason})") from None
 
     def numbers(table):
         return (isinstance(table, dict) and list(table) == list(campaign.names)
@@ -32,7 +32,7 @@ def read_record(path, campaign):
     if not (numbers(record.get("parameters") if isinstance(record, dict) else None)
             and isinstance(initial, dict) and numbers(initial.get("parameters"))
             and isinstance(misfit, (int, float)) and math.isfinite(misfit)):
-        raise ValueError(f"--plot-only: {shown}: not a fit record of this campaign (finite "
+        raise ValueError(f"{option}: {shown}: not a fit record of this campaign (finite "
                          f"parameters {', '.join(campaign.names)}, initial values and misfit "
                          "expected)")
     return record
