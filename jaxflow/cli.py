@@ -1,4 +1,5 @@
-"""Command line: ``jaxflow simulate | calibrate | profile | sample | figures | bench``.
+"""Command line: ``jaxflow simulate | calibrate | profile | sample | compare | design | figures |
+bench``.
 
 Errors in the input end the program with exit code 2 and one line naming the parameter, its value
 and the valid range; no output file is written unless the whole run succeeded (files are written
@@ -181,6 +182,21 @@ def build_parser():
     sa.add_argument("--progress", action="store_true",
                     help="progress lines on stderr even when it is not a terminal")
     sa.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    co = sub.add_parser("compare", help="fit several campaigns (models) of one data set and "
+                        "compare chi2, AIC and BIC")
+    co.add_argument("campaigns", nargs="+", metavar="CAMPAIGN", help="campaign files (two or more)")
+    co.add_argument("--json", metavar="PATH", help="write the comparison as JSON")
+    co.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    de = sub.add_parser("design", help="rank candidate observations by how much they would "
+                        "shrink the uncertainty (D-optimal gain at the best fit)")
+    de.add_argument("campaign", help="campaign file, see calibration/README.md")
+    de.add_argument("--candidates", metavar="FILE", required=True,
+                    help="candidate observations ([[candidate]] tables, calibration/README.md)")
+    de.add_argument("--json", metavar="PATH", required=True, help="ranking record")
+    de.add_argument("--pick", type=int, default=1, help="greedy best K together (1)")
+    de.add_argument("--from", dest="from_fit", metavar="FIT.json",
+                    help="use this fit record of the campaign instead of fitting first")
+    de.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     f = sub.add_parser("figures", help="recompute the paper's Figures 5, 10-16 and Table 1")
     f.add_argument("--out", default="figures", help="output folder (figures)")
     f.add_argument("--only", metavar="LIST",
@@ -487,6 +503,54 @@ def run_sample(args, log):
     return 0
 
 
+def run_compare(args, log):
+    from jaxflow.calibrate import load_campaign
+    from jaxflow.calibrate.compare import compare, same_data, table
+
+    if len(args.campaigns) < 2:
+        raise ValueError("jaxflow compare needs at least two campaigns")
+    campaigns = [load_campaign(path) for path in args.campaigns]
+    same_data(campaigns)  # before any fit
+    inputs = [("campaign", path) for path in args.campaigns]
+    check_outputs(_outputs(args, "json"), inputs)
+    record = compare(campaigns, log=log)
+    if args.json is not None:
+        commit(staged(args.json, lambda tmp: _dump_json(record, tmp)), args.json)
+    print(table(record))
+    log(f"jaxflow compare: {len(campaigns)} models fitted in {record['wall_time_s']:.0f} s"
+        + (f"; wrote {args.json}" if args.json is not None else ""))
+    return 0
+
+
+def run_design(args, log):
+    from jaxflow.calibrate import load_campaign
+    from jaxflow.calibrate.design import design, load_candidates
+    from jaxflow.calibrate.report import read_record
+
+    campaign = load_campaign(args.campaign)
+    candidates = load_candidates(args.candidates)
+    if not 1 <= args.pick <= len(candidates):
+        raise ValueError(f"--pick = {args.pick} must be an integer in [1, {len(candidates)}] "
+                         "(the number of candidates)")
+    inputs = [("campaign", args.campaign), ("--candidates", args.candidates),
+              *(("data set file", path) for path in campaign.dataset.files)]
+    if args.from_fit is not None:
+        inputs.append(("--from", args.from_fit))
+    check_outputs(_outputs(args, "json"), inputs)
+    fit = read_record(args.from_fit, campaign, option="--from") if args.from_fit else None
+    record = design(campaign, candidates, pick=args.pick, fit=fit, log=log)
+    commit(staged(args.json, lambda tmp: _dump_json(record, tmp)), args.json)
+    for r in record["ranking"]:
+        sd = ", ".join(f"{n} {v:.3g}" if v is not None else f"{n} none"
+                       for n, v in r["predicted_sd"].items())
+        print(f"{r['candidate']:<28} gain {r['gain']:8.3f}  predicted sd: {sd}")
+    now = ", ".join(f"{n} {v:.3g}" if v is not None else f"{n} none"
+                    for n, v in record["current_sd"].items())
+    log(f"jaxflow design: sd now: {now}; greedy {args.pick}: "
+        + ", ".join(r["candidate"] for r in record["greedy"]) + f"; wrote {args.json}")
+    return 0
+
+
 def _end(value):
     return "open" if value is None else f"{value:.4g}"
 
@@ -600,6 +664,10 @@ def _main(argv):
             return run_calibrate(args, log)
         if args.command == "profile":
             return run_profile(args, log)
+        if args.command == "compare":
+            return run_compare(args, log)
+        if args.command == "design":
+            return run_design(args, log)
         if args.command == "sample":
             return run_sample(args, log)
         if args.command == "bench":
