@@ -275,6 +275,7 @@ def plot_corner(record, path):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     names = list(record["parameters"])
     n = len(names)
@@ -308,6 +309,9 @@ def plot_corner(record, path):
             ax.axvline(record["best"]["parameters"][b], color="C3", lw=1)
             if log_scale[b]:
                 ax.set_xscale("log")
+                ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+            if i != j and log_scale[a]:
+                ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
             if i == n - 1:
                 ax.set_xlabel(f"{b} [{record['units'][b]}]")
             if j == 0 and i > 0:
