@@ -46,13 +46,13 @@ theta_deg = 22.0
 value = 1.3
 sigma = 0.4
 """
-CAMPAIGN = f"""[campaign]
-dataset = "{{dataset}}"
+CAMPAIGN = """[campaign]
+dataset = "{dataset}"
 nz = 10
 [parameters]
-{{parameters}}
+{parameters}
 [fixed]
-{{fixed}}
+{fixed}
 [optimizer]
 steps = 40
 """
