@@ -196,3 +196,23 @@ def test_bad_sampler_options_exit_2(tmp_path, capsys, option, value):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and option in err[0] and "must be an integer" in err[0]
     assert not (tmp_path / "s.json").exists()
+
+
+@needs_blackjax
+@pytest.mark.parametrize("contents, fragment", [
+    (None, "--from: "), ("{", "not a fit record"),
+    ('{"parameters": {"delta_deg": 25.0}, "initial": {"parameters": {"delta_deg": 25.0}}, '
+     '"misfit": 1}', "not a fit record of this campaign"),
+])
+def test_sample_from_a_bad_fit_record_exits_2(tmp_path, capsys, contents, fragment):
+    """--from is read before any work: a missing, broken or other campaign's record is one line
+    and exit 2, nothing written."""
+    campaign = write(tmp_path)
+    record = tmp_path / "fit.json"
+    if contents is not None:
+        record.write_text(contents)
+    assert main(["sample", str(campaign), "--json", str(tmp_path / "s.json"), "--from",
+                 str(record)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and fragment in err[0] and "--from" in err[0]
+    assert not (tmp_path / "s.json").exists()

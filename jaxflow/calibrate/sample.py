@@ -100,7 +100,10 @@ def start_points(x_best, cov, chains, key):
     """``chains`` starting points around x_best: draws of N(x_best, JITTER^2 cov), clipped to
     JITTER_LIMIT from it in each variable (identity covariance when cov is None)."""
     n = x_best.shape[0]
-    L = np.linalg.cholesky(cov) if cov is not None else np.eye(n) * 0.1
+    try:
+        L = np.linalg.cholesky(cov) if cov is not None else np.eye(n) * 0.1
+    except np.linalg.LinAlgError:  # J^T J invertible but its inverse not numerically positive
+        L = np.eye(n) * 0.1
     z = np.asarray(jax.random.normal(key, (chains, n)))
     step = np.clip(JITTER * z @ L.T, -JITTER_LIMIT, JITTER_LIMIT)
     return jnp.asarray(x_best[None, :] + step)
