@@ -15,8 +15,8 @@ Chains start at the best fit (a fit is run first unless one is given), each move
 the Gauss-Newton covariance in x; that covariance is also the initial inverse mass matrix (dense)
 of BlackJAX's window adaptation (Stan's: step size by dual averaging, mass matrix from the
 windows' draws), run on every chain at once under ``jax.vmap``, the chains sharded over the
-devices as :func:`~jaxflow.simulate.simulate_batch` shards a batch. Draws follow in chunks (a
-progress line after each).
+devices as :func:`~jaxflow.simulate.simulate_batch` shards a batch (a host callback counts its
+steps for the progress lines). Draws follow in chunks (a progress line after each).
 
 Diagnostics: R-hat and bulk ESS of Vehtari et al. (2021), BlackJAX's
 ``potential_scale_reduction`` and ``effective_sample_size`` applied to the rank-normalised draws
@@ -149,9 +149,25 @@ def run_chains(logdensity, x0, key, *, warmup, draws, inverse_mass=None, progres
     progress = progress or (lambda msg: None)
     chains, n = x0.shape
     imm = jnp.asarray(inverse_mass if inverse_mass is not None else np.eye(n))
+    every, seen = max(1, math.ceil(warmup / CHUNKS)), []
+
+    def tick():  # on the host, once per warm-up step of all the chains together
+        seen.append(time.perf_counter())
+        done = len(seen)
+        if done % every == 0 or done == warmup:
+            elapsed = seen[-1] - seen[0]
+            progress(f"jaxflow sample: warm-up step {done}/{warmup} of {chains} chains; elapsed "
+                     f"{elapsed:.0f} s, about {elapsed / max(done - 1, 1) * (warmup - done):.0f}"
+                     " s left")
+
+    def count(state, info, adaptation_state):
+        # a callback without batched arguments fires once per step under vmap, not per chain
+        jax.debug.callback(tick)
+
     adaptation = blackjax.window_adaptation(
         blackjax.nuts, logdensity, is_mass_matrix_diagonal=False,
-        initial_inverse_mass_matrix=imm, target_acceptance_rate=TARGET_ACCEPTANCE)
+        initial_inverse_mass_matrix=imm, target_acceptance_rate=TARGET_ACCEPTANCE,
+        adaptation_info_fn=count)
     warm_key, draw_key = jax.random.split(key)
 
     def adapt(k, x):
@@ -163,7 +179,7 @@ def run_chains(logdensity, x0, key, *, warmup, draws, inverse_mass=None, progres
         *_shard((jax.random.split(warm_key, chains), x0))))
     warm_time = time.perf_counter() - start
     progress(f"jaxflow sample: warm-up of {warmup} steps on {chains} chains done in "
-             f"{warm_time:.0f} s")
+             f"{warm_time:.0f} s (with compilation)")
 
     chunk = max(1, math.ceil(draws / CHUNKS))
 
