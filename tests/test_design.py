@@ -166,3 +166,29 @@ def test_bad_candidates_are_refused_in_one_line(tmp_path, text, message):
         load_candidates(path)
     assert message in str(err.value) and "\n" not in str(err.value)
     assert str(path) in str(err.value)
+
+
+def test_design_command_line_record(table1, tmp_path, capsys):
+    """jaxflow design from a fit record: the record's contract (ranking best first, each with
+    candidate, gain, predicted_sd per parameter; the greedy pick) and one line per candidate."""
+    folder, campaign, fit = table1
+    (tmp_path / "fit.json").write_text(json.dumps(fit))
+    out = tmp_path / "d.json"
+    assert main(["design", str(folder / "c.toml"), "--candidates", str(folder / "cand.toml"),
+                 "--json", str(out), "--from", str(tmp_path / "fit.json"), "--pick", "2",
+                 "--quiet"]) == 0
+    record = json.loads(out.read_text())
+    assert [set(r) for r in record["ranking"]] == [{"candidate", "gain", "predicted_sd"}] * 3
+    assert all(set(r["predicted_sd"]) == set(campaign.names) for r in record["ranking"])
+    assert [r["candidate"] for r in record["greedy"]][0] == record["ranking"][0]["candidate"]
+    assert len(capsys.readouterr().out.strip().splitlines()) == 3
+
+
+@pytest.mark.parametrize("pick", ["0", "4"])
+def test_design_bad_pick_exits_2(table1, tmp_path, capsys, pick):
+    folder, _, _ = table1
+    assert main(["design", str(folder / "c.toml"), "--candidates", str(folder / "cand.toml"),
+                 "--json", str(tmp_path / "d.json"), "--pick", pick]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--pick" in err[0] and "[1, 3]" in err[0]
+    assert not (tmp_path / "d.json").exists()
