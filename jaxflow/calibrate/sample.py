@@ -299,7 +299,10 @@ def plot_corner(record, path):
     names = list(record["parameters"])
     n = len(names)
     draws = {k: np.asarray(v) for k, v in record["draws"].items()}
-    log_scale = {k: record["units"][k] == "m^2/s" for k in names}
+    # log axes for nu where its draws span a decade or more (Table 1), linear where they do not
+    # (a log axis over 2% shows no tick labels)
+    log_scale = {k: record["units"][k] == "m^2/s" and draws[k].max() > 10.0 * draws[k].min()
+                 for k in names}
     fig, axes = plt.subplots(n, n, figsize=(2.6 * n + 0.8, 2.6 * n + 0.6), squeeze=False,
                              constrained_layout=True)
 
@@ -331,12 +334,16 @@ def plot_corner(record, path):
                 ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
             if i != j and log_scale[a]:
                 ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+            if not log_scale[b]:
+                ax.ticklabel_format(axis="x", useOffset=False)
+            if i != j and not log_scale[a]:
+                ax.ticklabel_format(axis="y", useOffset=False)
             if i == n - 1:
                 ax.set_xlabel(f"{b} [{record['units'][b]}]")
             if j == 0 and i > 0:
                 ax.set_ylabel(f"{a} [{record['units'][a]}]")
     fig.suptitle(f"{record['dataset']}: posterior, {record['chains']} chains x "
-                 f"{record['draws_per_chain']} draws, {record['divergences']} divergences "
-                 "(red: best fit; dotted: 90%)", fontsize=9)
+                 f"{record['draws_per_chain']} draws, {record['divergences']} divergences\n"
+                 "(red: best fit; dotted: 90% interval)", fontsize=9)
     fig.savefig(path, dpi=100, format="png")
     plt.close(fig)
