@@ -373,16 +373,21 @@ def test_extreme_sigma_that_overflows_the_weights_is_refused_by_the_loader(tiny,
         load_dataset(tiny / "ds")
 
 
-def test_extreme_profile_that_underflows_stops_the_fit_with_one_line(tiny):
-    # alpha1 = 1e-300: the layer is at rest at once and d t_stop / d delta is NaN; the fit
-    # used to write NaN parameters and "converged: true"
+def test_extreme_profile_that_underflows_gives_an_honest_fit(tiny):
+    # alpha1 = 1e-300: the layer is at rest at once, t_stop = 0 whatever delta. The fit used to
+    # write NaN parameters and "converged: true"; then d t_stop / d delta was NaN and the fit
+    # stopped with one line. With the stop's dense output the derivative is the true one, 0:
+    # the fit ends, says the data do not constrain delta and gives no error bar, and writes no NaN
     (tiny / "c.toml").write_text(TINY_CAMPAIGN.replace("nu = 1e-3", "nu = 1e-3\nalpha1 = 1e-300"))
     (tiny / "ds" / "manifest.toml").write_text(  # the stopping time only
         TINY_SET.replace('[[interface]]\ntheta_deg = 22.0\nfile = "b.csv"\nsigma = 1e-4\n', ""))
     code, lines = cli(["calibrate", "c.toml", "--json", "r.json", "--quiet"], tiny)
-    assert_one_error(code, lines, "is not finite")
-    assert "stopping time at theta 22 deg" in lines[0] and "c.toml" in lines[0]
-    assert not (tiny / "r.json").exists() and not (tiny / "r.png").exists()
+    assert code == 0, lines
+    assert any("do not constrain" in line and "delta_deg" in line for line in lines), lines
+    assert all(line.startswith("jaxflow: warning: ") for line in lines), lines
+    record = json.loads((tiny / "r.json").read_text())  # strict JSON: a NaN would not parse
+    assert record["uncertainty"]["delta_deg"] is None  # no error bar on what is not determined
+    assert record["parameters"]["delta_deg"] == 26.0  # the start: nothing pulls delta anywhere
 
 
 def test_extreme_nan_in_a_fit_stops_it_at_that_step(tiny, monkeypatch):

@@ -365,12 +365,12 @@ def test_the_profile_matches_a_brute_force_minimisation(table1):
     (["--points", "2"], "--points = 2 must be an integer in [3, 1000]"),
     (["--json", "c.toml"], "c.toml"),
 ])
-def test_bad_profile_arguments_exit_2_with_one_line_and_no_output(tmp_path, capsys, args,
-                                                                  fragment):
+def test_bad_profile_arguments_exit_2_with_one_line_and_no_output(tmp_path, capsys, monkeypatch,
+                                                                  args, fragment):
+    # relative paths: a message shortens a long path, and tmp_path's length varies by worker
+    monkeypatch.chdir(tmp_path)
     (tmp_path / "c.toml").write_text(TABLE1)
-    argv = ["profile", str(tmp_path / "c.toml"), "--json", str(tmp_path / "p.json"),
-            "--plot", str(tmp_path / "p.png")]
-    argv += [str(tmp_path / a) if a.endswith(".toml") else a for a in args]
+    argv = ["profile", "c.toml", "--json", "p.json", "--plot", "p.png", *args]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("jaxflow profile: error: ") and fragment in err[0]

@@ -11,17 +11,33 @@ import pytest
 import jaxflow as jf
 
 
+def extrapolated_stop(n, dt, maxima, last):
+    """The stop from max U of the last four moving profiles (steps n-3..n): the real root in
+    [0, 2] steps after t_n of the cubic through them (numpy's polyfit and roots), nearest the
+    linear estimate between max U^n and the step's pre-projection maximum ``last``; that linear
+    estimate itself when fewer than four moving profiles exist."""
+    linear = maxima[-1] / (maxima[-1] - last)
+    if n < 3:
+        return (n + linear) * dt
+    cubic = np.polyfit([-3.0, -2.0, -1.0, 0.0], maxima[-4:], 3)
+    roots = [r.real for r in np.roots(cubic) if abs(r.imag) < 1e-12 and 0.0 <= r.real <= 2.0]
+    s = min(roots, key=lambda r: abs(r - linear)) if roots else linear
+    return (n + s) * dt
+
+
 def numpy_projection(U0, h, nu, S, dt, n_steps):
     nz = U0.size
     dz = h / nz
     U = U0.copy()
     history = [U.copy()]
+    maxima = []
     t_stop = np.inf
     for n in range(n_steps):
+        maxima.append(U.max())
         ghost = np.concatenate([[-U[0]], U, [U[-1]]])  # U_0 = -U_1, U_{nz+1} = U_nz
         half = U + dt * (nu * (ghost[2:] - 2 * U + ghost[:-2]) / dz**2 - S)
         if np.isinf(t_stop) and U.max() > 0 and half.max() <= 0:
-            t_stop = n * dt + dt * U.max() / (U.max() - half.max())
+            t_stop = extrapolated_stop(n, dt, maxima, half.max())
         U = np.maximum(half, 0.0)
         history.append(U.copy())
     return np.array(history), t_stop
@@ -43,4 +59,6 @@ def test_projection_matches_a_numpy_loop(theta):
     expected = np.array([history[k] for k in steps] + [0.75 * history[7] + 0.25 * history[8]])
     np.testing.assert_allclose(np.asarray(sol.U), expected, rtol=1e-12, atol=1e-14)
     assert np.isfinite(t_stop)
+    # the same root found two ways (polyfit and roots here, Newton on the Lagrange form there):
+    # agreeing to round-off
     assert float(sol.t_stop) == pytest.approx(t_stop, rel=1e-12)

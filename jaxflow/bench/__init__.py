@@ -112,8 +112,10 @@ def run_numpy(scene, plan):
     r, thr = nu * dt / dz**2, 0.5 * C0 * dz**2
     Z = (np.arange(nz) + 0.5) * dz
     b = [float(scene.b0)]
+    maxima = []
     for n in range(plan.n_steps):
         m0 = U.max()
+        maxima.append(m0)
         ghost = np.concatenate([-U[:1], U, U[-1:]])
         V = U + r * (ghost[2:] - 2.0 * U + ghost[:-2]) - S * dt
         U = np.maximum(V, 0.0)
@@ -127,8 +129,30 @@ def run_numpy(scene, plan):
         b.append(min(max(bb, floor, 0.0), h))
         m1 = V.max()
         if m0 > 0.0 and m1 <= 0.0:
-            return np.array(b), n * dt + dt * m0 / (m0 - m1)
+            return np.array(b), extrapolated_stop(n, dt, maxima, m1)
     return np.array(b), math.inf
+
+
+def extrapolated_stop(n, dt, maxima, last):
+    """The stop as the projection scheme places it (:func:`jaxflow.observables.dense_crossing`):
+    the root of the cubic through max U of steps n-3..n (at s = -3..0), by Newton's method from
+    the linear estimate between max U^n and ``last``, the step's pre-projection maximum."""
+    linear = maxima[-1] / (maxima[-1] - last)
+    if n < 3:
+        return (n + linear) * dt
+    m = maxima[-4:]
+
+    def p(s):
+        nodes = (-3.0, -2.0, -1.0, 0.0)
+        return sum(m[j] * math.prod((s - nodes[k]) / (nodes[j] - nodes[k])
+                                    for k in range(4) if k != j) for j in range(4))
+    s, eps = linear, 1e-7
+    for _ in range(8):
+        slope = (p(s + eps) - p(s - eps)) / (2.0 * eps)
+        if not slope < 0.0:
+            return (n + linear) * dt
+        s = min(max(s - p(s) / slope, 0.0), 2.0)
+    return (n + s) * dt
 
 
 # -- the benchmarks -------------------------------------------------------------------------------

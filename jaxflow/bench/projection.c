@@ -37,14 +37,49 @@ static double interface(const double *U, int nz, double h, double C0) {
 
 /* U: initial velocities (nz), overwritten by the final state; work: nz doubles of scratch;
  * b: n_steps + 1 outputs. Returns the number of steps taken; *t_stop is -1 if no stop. */
+/* The cubic through m[0..3] at s = -3..0 (Lagrange form) and its derivative. */
+static double cubic(const double *m, double s, double *slope) {
+    static const double nodes[4] = {-3.0, -2.0, -1.0, 0.0};
+    double value = 0.0, d = 0.0;
+    for (int j = 0; j < 4; ++j) {
+        double w = 1.0, dw = 0.0;
+        for (int k = 0; k < 4; ++k) {
+            if (k == j) continue;
+            double f = (s - nodes[k]) / (nodes[j] - nodes[k]);
+            dw = dw * f + w / (nodes[j] - nodes[k]);
+            w *= f;
+        }
+        value += m[j] * w;
+        d += m[j] * dw;
+    }
+    *slope = d;
+    return value;
+}
+
+/* The stop inside step n (jaxflow.observables.dense_crossing): the root of the cubic through
+ * max U of steps n-3..n, by Newton's method from the linear estimate between m[3] and last. */
+static double stop_time(int n, double dt, const double *m, double last) {
+    double linear = m[3] / (m[3] - last), s = linear, slope;
+    if (n < 3) return (n + linear) * dt;
+    for (int it = 0; it < 8; ++it) {
+        double p = cubic(m, s, &slope);
+        if (!(slope < 0.0)) return (n + linear) * dt;
+        s -= p / slope;
+        s = s < 0.0 ? 0.0 : (s > 2.0 ? 2.0 : s);
+    }
+    return (n + s) * dt;
+}
+
 int projection_run(double *U, double *work, int nz, int n_steps, double dt, double h, double nu,
                    double S, double C0, double *b, double b0, double *t_stop) {
     double dz = h / nz, r = nu * dt / (dz * dz), sdt = S * dt;
+    double maxima[4] = {0.0, 0.0, 0.0, 0.0};
     b[0] = b0;
     *t_stop = -1.0;
     for (int n = 0; n < n_steps; ++n) {
         double m0 = 0.0, m1 = -INFINITY;
         for (int j = 0; j < nz; ++j) m0 = U[j] > m0 ? U[j] : m0;
+        maxima[0] = maxima[1]; maxima[1] = maxima[2]; maxima[2] = maxima[3]; maxima[3] = m0;
         for (int j = 0; j < nz; ++j) {
             double below = j > 0 ? U[j - 1] : -U[0];
             double above = j < nz - 1 ? U[j + 1] : U[nz - 1];
@@ -55,7 +90,7 @@ int projection_run(double *U, double *work, int nz, int n_steps, double dt, doub
         for (int j = 0; j < nz; ++j) U[j] = work[j];
         b[n + 1] = interface(U, nz, h, C0);
         if (m0 > 0.0 && m1 <= 0.0) {
-            *t_stop = n * dt + dt * m0 / (m0 - m1);
+            *t_stop = stop_time(n, dt, maxima, m1);
             return n + 1;
         }
     }
