@@ -105,8 +105,10 @@ def plot_fit(misfit, record, path):
                 ax_u.plot(np.asarray(sols[0].U[i]), sols[0].Z, "-", color=f"C{k + 1}")
             ax_u.set(xlabel="U [m/s]", ylabel="Z [m]", title=f"θ = {theta:g}°: U(Z), model —")
             ax_u.legend(fontsize=7, loc="best")
-        elif ax_u is not None:  # a slope without profiles among slopes with some
+        elif ax_u is not None:  # a slope without profiles among slopes with some: say so
             ax_u.axis("off")
+            ax_u.text(0.5, 0.5, f"θ = {theta:g}°: no U(Z) data at this slope", ha="center",
+                      va="center", transform=ax_u.transAxes, color="0.4")
     errors = record.get("uncertainty") or {}
     shown = ", ".join(f"{n} = {with_error(v, errors.get(n))}"
                       for n, v in zip(names, fitted, strict=True))
