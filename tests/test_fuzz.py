@@ -33,7 +33,9 @@ from jaxflow.cli import build_parser, main
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DATASETS = sorted(p.parent for p in (ROOT / "data").rglob("manifest.toml"))
-CAMPAIGNS = sorted((ROOT / "calibration").glob("*.toml"))
+# the bundled campaigns (calibration/ also holds a candidates file for jaxflow design)
+CAMPAIGNS = sorted(p for p in (ROOT / "calibration").glob("*.toml")
+                   if "[campaign]" in p.read_text())
 
 
 def fuzz_settings(n):
