@@ -82,6 +82,8 @@ def test_compare_criteria_and_table(table1, tmp_path, capsys):
     assert main(["compare", str(folder / "c.toml"), str(one), "--json", str(out),
                  "--quiet"]) == 0
     record = json.loads(out.read_text())
+    assert set(record["provenance"]) == {"version", "command", "jax_version", "devices", "inputs",
+                                         "timestamp"}  # every JSON the CLI writes (issue 14)
     two, single = record["models"]
     assert (two["k"], single["k"], two["n"], two["dof"]) == (2, 1, 3, 1)
     assert math.isclose(two["chi2"], fit["misfit"], rel_tol=1e-12)
@@ -178,6 +180,8 @@ def test_design_command_line_record(table1, tmp_path, capsys):
                  "--json", str(out), "--from", str(tmp_path / "fit.json"), "--pick", "2",
                  "--quiet"]) == 0
     record = json.loads(out.read_text())
+    assert set(record["provenance"]) == {"version", "command", "jax_version", "devices", "inputs",
+                                         "timestamp"}  # every JSON the CLI writes (issue 14)
     assert [set(r) for r in record["ranking"]] == [{"candidate", "gain", "predicted_sd"}] * 3
     assert all(set(r["predicted_sd"]) == set(campaign.names) for r in record["ranking"])
     assert [r["candidate"] for r in record["greedy"]][0] == record["ranking"][0]["candidate"]
