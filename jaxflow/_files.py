@@ -194,6 +194,24 @@ def commit(tmp, path):
         raise ValueError(f"cannot write {_shown(path)}: {err.strerror}") from None
 
 
+def commit_all(writes):
+    """Write every (path, write) of ``writes`` together: all are staged first, then committed, so
+    that a failure in any leaves none of them half-written (the staged ones are removed).
+    Returns the paths."""
+    pending = []
+    try:
+        for path, write in writes:
+            pending.append((staged(path, write), path))
+        for tmp, path in pending:
+            commit(tmp, path)
+    except BaseException:
+        for tmp, _ in pending:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        raise
+    return [path for _, path in pending]
+
+
 def _remove(tmp):
     try:
         os.unlink(tmp)

@@ -19,7 +19,7 @@ import sys
 import tempfile
 import time
 
-from jaxflow._files import check_outputs, clean_stale, commit, staged, staging_prefix
+from jaxflow._files import check_outputs, clean_stale, commit, commit_all, staged, staging_prefix
 from jaxflow._progress import Progress, wanted
 from jaxflow._provenance import provenance
 from jaxflow.sources import OPTIONAL_TERMS
@@ -314,29 +314,19 @@ def run_simulate(args, log):
               "provenance": provenance([args.source_file])}
     record["units"] = {"t": "s", "b": "m", "Z": "m", "U": "m/s", "t_stop": "s", "t_c": "s",
                        "b_min": "m", "angles": "deg", "nu": "m^2/s", "wall_time_s": "s"}
-    pending = []
-    try:
-        if args.json is not None:
-            pending.append((staged(args.json, lambda tmp: _dump_json(record, tmp)), args.json))
-        if args.plot is not None:
-            title = (f"theta = {args.theta:g} deg, delta = {args.delta:g} deg, {args.profile}, "
-                     f"{scene.rheology.name}" + (f" nu = {args.nu:g} m^2/s"
-                                                 if args.rheology == "constant" else ""))
-            pending.append((staged(args.plot, lambda tmp: plot_solution(sol, tmp, title)),
-                            args.plot))
-        if args.csv is not None:
-            for name, write in _tidy_csv(sol, args.csv_after_stop).items():
-                path = os.path.join(args.csv, name)
-                pending.append((staged(path, write), path))
-        for tmp, final in pending:
-            commit(tmp, final)
-    except BaseException:
-        for tmp, _ in pending:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        raise
-    for _, final in pending:
-        log(f"jaxflow: wrote {final}")
+    writes = []
+    if args.json is not None:
+        writes.append((args.json, lambda tmp: _dump_json(record, tmp)))
+    if args.plot is not None:
+        title = (f"theta = {args.theta:g} deg, delta = {args.delta:g} deg, {args.profile}, "
+                 f"{scene.rheology.name}" + (f" nu = {args.nu:g} m^2/s"
+                                             if args.rheology == "constant" else ""))
+        writes.append((args.plot, lambda tmp: plot_solution(sol, tmp, title)))
+    if args.csv is not None:
+        writes += [(os.path.join(args.csv, name), write)
+                   for name, write in _tidy_csv(sol, args.csv_after_stop).items()]
+    for path in commit_all(writes):
+        log(f"jaxflow: wrote {path}")
     return 0
 
 
@@ -365,6 +355,24 @@ def _tidy_csv(sol, after_stop=False):
     return {"b.csv": writer("t,b", zip(t, b, strict=True)), "U.csv": writer("t,Z,U", rows)}
 
 
+def _record_paths(args, suffix=""):
+    """(json path, plot path, their option names) of a campaign command: ``--json`` or
+    results/<campaign><suffix>.json, ``--plot`` or the PNG next to it."""
+    stem = os.path.splitext(os.path.basename(args.campaign))[0]
+    json_path = (args.json if args.json is not None
+                 else os.path.join("results", f"{stem}{suffix}.json"))
+    plot_path = (args.plot if args.plot is not None
+                 else os.path.splitext(json_path)[0] + ".png")
+    return (json_path, plot_path, "--json" if args.json is not None else "--json (default)",
+            "--plot" if args.plot is not None else "--plot (default: next to --json)")
+
+
+def _campaign_inputs(args, campaign):
+    """The files a campaign command reads, named for check_outputs."""
+    return [("campaign", args.campaign),
+            *(("data set file", path) for path in campaign.dataset.files)]
+
+
 def run_calibrate(args, log):
     from jaxflow.calibrate import Misfit, calibrate, load_campaign
     from jaxflow.calibrate.fit import checkpoint_path
@@ -375,14 +383,8 @@ def run_calibrate(args, log):
     campaign = load_campaign(args.campaign)
     for note in campaign.dataset.notes:  # what the loader fixed up in the data files
         warn(note)
-    stem = os.path.splitext(os.path.basename(args.campaign))[0]
-    json_path = args.json if args.json is not None else os.path.join("results", f"{stem}.json")
-    plot_path = (args.plot if args.plot is not None
-                 else os.path.splitext(json_path)[0] + ".png")
-    json_option = "--json" if args.json is not None else "--json (default)"
-    plot_option = "--plot" if args.plot is not None else "--plot (default: next to --json)"
-    inputs = [("campaign", args.campaign),
-              *(("data set file", path) for path in campaign.dataset.files)]
+    json_path, plot_path, json_option, plot_option = _record_paths(args)
+    inputs = _campaign_inputs(args, campaign)
     if args.plot_only:  # the record is read: an input
         check_outputs([(json_option, json_path)])
         check_outputs([(plot_option, plot_path)], [*inputs, (json_option, json_path)])
@@ -431,29 +433,13 @@ def run_profile(args, log):
     if not 3 <= args.points <= MAX_POINTS:  # before any work
         raise ValueError(f"--points = {args.points} must be an integer in [3, {MAX_POINTS}]")
     campaign = load_campaign(args.campaign)
-    stem = os.path.splitext(os.path.basename(args.campaign))[0]
-    json_path = (args.json if args.json is not None
-                 else os.path.join("results", f"{stem}_profile.json"))
-    plot_path = (args.plot if args.plot is not None
-                 else os.path.splitext(json_path)[0] + ".png")
-    inputs = [("campaign", args.campaign),
-              *(("data set file", path) for path in campaign.dataset.files)]
-    check_outputs([("--json" if args.json is not None else "--json (default)", json_path),
-                   ("--plot" if args.plot is not None else "--plot (default: next to --json)",
-                    plot_path)], inputs)
+    json_path, plot_path, json_option, plot_option = _record_paths(args, "_profile")
+    check_outputs([(json_option, json_path), (plot_option, plot_path)],
+                  _campaign_inputs(args, campaign))
     record = profile(campaign, args.points, log=lambda msg: print(msg, file=sys.stderr),
                      progress=log if wanted(args) else None)
-    pending = []
-    try:
-        pending.append((staged(json_path, lambda tmp: _dump_json(record, tmp)), json_path))
-        pending.append((staged(plot_path, lambda tmp: plot_profiles(record, tmp)), plot_path))
-        for tmp, final in pending:
-            commit(tmp, final)
-    except BaseException:
-        for tmp, _ in pending:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        raise
+    commit_all([(json_path, lambda tmp: _dump_json(record, tmp)),
+                (plot_path, lambda tmp: plot_profiles(record, tmp))])
     shown = "; ".join(
         f"{n}: 68% [{_end(p['ci68'][0])}, {_end(p['ci68'][1])}], 95% [{_end(p['ci95'][0])}, "
         f"{_end(p['ci95'][1])}] {record['units'][n]}" for n, p in record["profiles"].items())
@@ -477,36 +463,19 @@ def run_sample(args, log):
     if not 0 <= args.seed < 2**63:
         raise ValueError(f"--seed = {args.seed} must be an integer in [0, 2^63)")
     campaign = load_campaign(args.campaign)
-    stem = os.path.splitext(os.path.basename(args.campaign))[0]
-    json_path = (args.json if args.json is not None
-                 else os.path.join("results", f"{stem}_sample.json"))
-    plot_path = (args.plot if args.plot is not None
-                 else os.path.splitext(json_path)[0] + ".png")
-    inputs = [("campaign", args.campaign),
-              *(("data set file", path) for path in campaign.dataset.files)]
+    json_path, plot_path, json_option, plot_option = _record_paths(args, "_sample")
+    inputs = _campaign_inputs(args, campaign)
     if args.from_fit is not None:
         inputs.append(("--from", args.from_fit))
-    check_outputs([("--json" if args.json is not None else "--json (default)", json_path),
-                   ("--plot" if args.plot is not None else "--plot (default: next to --json)",
-                    plot_path)], inputs)
+    check_outputs([(json_option, json_path), (plot_option, plot_path)], inputs)
     fit = None
     if args.from_fit is not None:
         fit = read_record(args.from_fit, campaign, option="--from")
-    verbose = not args.quiet and (args.progress or sys.stderr.isatty())
     record = sample(campaign, chains=args.chains, draws=args.draws, warmup=args.warmup,
                     seed=args.seed, fit=fit, log=lambda msg: print(msg, file=sys.stderr),
-                    progress=log if verbose else None)
-    pending = []
-    try:
-        pending.append((staged(json_path, lambda tmp: _dump_json(record, tmp)), json_path))
-        pending.append((staged(plot_path, lambda tmp: plot_corner(record, tmp)), plot_path))
-        for tmp, final in pending:
-            commit(tmp, final)
-    except BaseException:
-        for tmp, _ in pending:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        raise
+                    progress=log if wanted(args) else None)
+    commit_all([(json_path, lambda tmp: _dump_json(record, tmp)),
+                (plot_path, lambda tmp: plot_corner(record, tmp))])
     shown = "; ".join(
         f"{n}: {p['q50']:.4g} [{p['q05']:.4g}, {p['q95']:.4g}] {record['units'][n]} (R-hat "
         f"{p['rhat']:.3f}, ESS {p['ess_bulk']:.0f})" for n, p in record["parameters"].items())
@@ -544,8 +513,7 @@ def run_design(args, log):
     if not 1 <= args.pick <= len(candidates):
         raise ValueError(f"--pick = {args.pick} must be an integer in [1, {len(candidates)}] "
                          "(the number of candidates)")
-    inputs = [("campaign", args.campaign), ("--candidates", args.candidates),
-              *(("data set file", path) for path in campaign.dataset.files)]
+    inputs = [*_campaign_inputs(args, campaign), ("--candidates", args.candidates)]
     if args.from_fit is not None:
         inputs.append(("--from", args.from_fit))
     check_outputs(_outputs(args, "json"), inputs)

@@ -7,6 +7,18 @@ from jaxflow.convergence import (
     rms_difference,
 )
 
+#: A coarse campaign (nz = 10) over a data set, its free and fixed parameters to fill in.
+SMALL_CAMPAIGN = """[campaign]
+dataset = "{dataset}"
+nz = 10
+[parameters]
+{parameters}
+[fixed]
+{fixed}
+[optimizer]
+steps = 40
+"""
+
 
 def central_difference(f, x, rel_step):
     """(f(x + e) - f(x - e)) / 2e with e = rel_step * |x|, for scalar x; f returns an array."""

@@ -14,22 +14,13 @@ import pathlib
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import SMALL_CAMPAIGN as CAMPAIGN
 
 from jaxflow.calibrate import Misfit, calibrate, load_campaign
 from jaxflow.calibrate.design import design, load_candidates
 from jaxflow.cli import main
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-CAMPAIGN = """[campaign]
-dataset = "{dataset}"
-nz = 10
-[parameters]
-{parameters}
-[fixed]
-{fixed}
-[optimizer]
-steps = 40
-"""
 NU_DELTA = ("nu = { initial = 1e-5, bounds = [1e-6, 2e-4] }\n"
             "delta_deg = { initial = 25.5, bounds = [24.5, 30.0] }")
 CANDIDATES = """[[candidate]]

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import SMALL_CAMPAIGN as CAMPAIGN
 
 from jaxflow.calibrate import Misfit, load_campaign
 from jaxflow.cli import main
@@ -45,16 +46,6 @@ b0 = 0.005
 theta_deg = 22.0
 value = 1.3
 sigma = 0.4
-"""
-CAMPAIGN = """[campaign]
-dataset = "{dataset}"
-nz = 10
-[parameters]
-{parameters}
-[fixed]
-{fixed}
-[optimizer]
-steps = 40
 """
 NU = "nu = { initial = 1e-5, bounds = [1e-6, 2e-4] }"
 KEYS = {"parameters", "divergences", "draws", "wall_time_s", "chains", "warmup", "seed",

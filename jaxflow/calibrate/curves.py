@@ -223,12 +223,17 @@ def _plain_points(table, fmt, name):
         body = table[1:]
         if not body:
             raise ValueError(f"{name}: no data rows after the header")
+    return columns, _pairs(body, name), ""
+
+
+def _pairs(rows, name):
+    """[(line, cell, cell)] of rows that must hold two values each."""
     points = []
-    for number, cells, _ in body:
+    for number, cells, _ in rows:
         if len(cells) != 2:
             raise ValueError(f"{name}:{number}: expected 2 values, found {len(cells)}")
         points.append((number, *cells))
-    return columns, points, ""
+    return points
 
 
 def _wpd_points(table, fmt, name):
@@ -244,12 +249,7 @@ def _wpd_points(table, fmt, name):
             raise ValueError(f"{name}:{number}: dataset = {show(fmt.dataset)} is given but this "
                              "is a single-dataset WebPlotDigitizer export (no header rows); "
                              "remove 'dataset' or export all datasets")
-        points = []
-        for number, cells, _ in table:
-            if len(cells) != 2:
-                raise ValueError(f"{name}:{number}: expected 2 values, found {len(cells)}")
-            points.append((number, *cells))
-        return columns, points, ""
+        return columns, _pairs(table, name), ""
     names, k = _pick_dataset(table, fmt, name)
     points = []
     for number, cells, _ in table[2:]:
