@@ -148,18 +148,24 @@ def test_observations_are_differentiable():
     import jaxflow as jf
 
     scene = jf.Scene.from_degrees(22.0)
-    plan = jf.plan(scene, nz=50, observe=(Discharge((0.2,), "q"),))
+    # early in the run, mid-run, and 0.02 s before the stop (0.78 s at nu = 5e-5), over nu
+    # +-20%: the interface crosses several cells of this grid across the window
+    plan = jf.plan(scene.replace(rheology=jf.ConstantViscosity(6e-5)), nz=50, t_end=0.9,
+                   observe=(Discharge((0.05, 0.2, 0.76), "q"),))
 
     def q(nu):
         return jf.simulate(scene.replace(rheology=jf.ConstantViscosity(nu)), plan=plan).observed[
-            "q"][0]
-    nu, step = 5e-5, 1e-9
-    central = (q(nu + step) - q(nu - step)) / (2 * step)
-    # on a fixed grid q is smooth in nu between the kinks where a cell enters or leaves the
-    # projection (a step of 1e-7 already crosses one: 7e-4 off); with a step of 2e-5 nu the
-    # truncation is negligible and round-off is ~1e-16 q / step, 2e-11 relative: 1e-7 is safe
-    assert float(jax.jacfwd(q)(nu)) == pytest.approx(float(central), rel=1e-7)
-    assert float(jax.grad(q)(nu)) == pytest.approx(float(central), rel=1e-7)
+            "q"]
+    forward, reverse = jax.jit(jax.jacfwd(q)), jax.jit(jax.jacrev(q))
+    step = 1e-9
+    for nu in (4e-5, 4.5e-5, 5e-5, 5.5e-5, 6e-5):
+        central = (np.asarray(q(nu + step)) - np.asarray(q(nu - step))) / (2 * step)
+        # on a fixed grid q is smooth in nu between the kinks where a cell enters or leaves the
+        # projection (a step of 1e-7 already crosses one: 7e-4 off at 5e-5); with a step of
+        # 2e-5 nu the truncation is negligible and round-off is ~1e-16 q / step, 2e-11
+        # relative: 1e-7 is safe
+        np.testing.assert_allclose(np.asarray(forward(nu)), central, rtol=1e-7)
+        np.testing.assert_allclose(np.asarray(reverse(nu)), central, rtol=1e-7)
 
 
 def test_a_plan_refuses_what_it_cannot_observe():

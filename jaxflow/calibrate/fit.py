@@ -281,7 +281,8 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
         x, state, _, history, spent, runs = _load_checkpoint(checkpoint, state, names, stamp,
                                                              campaign.steps, len(xs))
 
-    log(f"jaxflow calibrate: {campaign.path}: {len(campaign.dataset.slopes)} slopes, "
+    n_slopes = len(campaign.dataset.slopes)
+    log(f"jaxflow calibrate: {campaign.path}: {n_slopes} slope{'s' * (n_slopes != 1)}, "
         f"{campaign.dataset.n_observations} observations, free {', '.join(names)}; compiling ...")
     r0, J0 = (np.asarray(a) for a in linearised(jnp.asarray(p0)))
     f0, g0 = r0 @ r0, 2.0 * J0.T @ r0  # the misfit and its gradient in physical units
