@@ -120,17 +120,22 @@ def test_snapshot_b_is_b_of_every_step_interpolated(rheology, record_every):
     assert float(sol.snapshot_b[-1]) == pytest.approx(float(scene.h))
 
 
+@pytest.mark.parametrize("adjoint", ["reverse", "forward"])
 @pytest.mark.parametrize(("case", "record_every"), [
     ("nu explicit", 1), ("nu explicit", 64), ("mu-i explicit", 64), ("nu implicit", 1)])
-def test_solve_jvp_equals_forward_mode_autodiff(case, record_every):
+def test_solve_jvp_equals_forward_mode_autodiff(case, record_every, adjoint):
     # record_every 1: every block keeps all its profiles; 64: blocks without a snapshot keep only
     # their last one and are redone in full where the layer stops.
-    # solve_jvp runs the derivative rows through the steps with U; jax.jacfwd of solve runs JAX's
-    # own linearisation. The same derivative evaluated in a different order: agreement to the
-    # accumulated round-off. Derivatives: 1e-11 of their largest entry; measured at most 1e-13, on
-    # t_c, which divides by a second difference of b in time. Values: the U row runs through the
-    # stacked stencil, compiled differently from the one-row run, so they agree to round-off only;
-    # rtol 1e-12 (measured 3e-14).
+    # The reference is jax.jacfwd of solve on the default ("reverse") plan: JAX's own
+    # linearisation of every step. On a "forward" plan solve_jvp (and jax.jacfwd, which goes the
+    # same way) runs the derivative rows through the steps in the same array as U
+    # (_pytree.derivative_rows), and the blocks in a while loop: the same derivative evaluated in
+    # a different order, so agreement to the accumulated round-off. Derivatives: 1e-11 of their
+    # largest entry; measured at most 1e-13, on t_c, which divides by a second difference of b in
+    # time. Values: the U row runs through the stacked stencil, compiled differently from the
+    # one-row run, so they agree to round-off only; rtol 1e-12 (measured 3e-14).
+    import dataclasses
+
     from jaxflow.schemes.projection import solve, solve_jvp
 
     rheology, stepping = case.split()
@@ -144,6 +149,7 @@ def test_solve_jvp_equals_forward_mode_autodiff(case, record_every):
                    courant=5.0 if stepping == "implicit" else 0.9)
     reference = solve(scene_of(p0), plan)
     J = jax.jacfwd(lambda p: solve(scene_of(p), plan))(p0)
+    plan = dataclasses.replace(plan, adjoint=adjoint)
     tangents = jax.vmap(lambda e: jax.jvp(scene_of, (p0,), (e,))[1])(jnp.eye(3))
     sol, dsol = solve_jvp(scene_of(p0), tangents, plan)
     assert np.isfinite(float(sol.t_stop))
@@ -154,6 +160,32 @@ def test_solve_jvp_equals_forward_mode_autodiff(case, record_every):
         scale = max(np.max(np.abs(expected)), 1e-300)
         np.testing.assert_allclose(np.asarray(getattr(dsol, name)), expected, rtol=0,
                                    atol=1e-11 * scale)
+
+
+def test_derivative_rows_under_a_batch_of_scenes():
+    # A batch of scenes (vmap over the parameters) differentiated in forward mode on a "forward"
+    # plan: the derivative-rows rule then sees batched values and falls back to one direction at
+    # a time (_pytree.derivative_rows). Each member must match its own unbatched derivative to
+    # round-off (1e-11 of the largest entry, as above).
+    import dataclasses
+
+    from jaxflow.schemes.projection import solve, solve_jvp
+
+    def scene_of(p):
+        return viscous().replace(rheology=jf.ConstantViscosity(p[0]), delta=p[1])
+    ps = jnp.asarray([[4e-5, np.deg2rad(26.0)], [5e-5, np.deg2rad(25.8)]])
+    plan = dataclasses.replace(jf.plan(scene_of(ps[0]), nz=30, snapshots=(0.2,), t_end=1.2),
+                               adjoint="forward")
+    tangents = jax.vmap(lambda e: jax.jvp(scene_of, (ps[0],), (e,))[1])(jnp.eye(2))
+    batched = jax.vmap(lambda p: solve_jvp(scene_of(p), tangents, plan))(ps)
+    reverse = dataclasses.replace(plan, adjoint="reverse")
+    for k, p in enumerate(ps):
+        J = jax.jacfwd(lambda p: solve(scene_of(p), reverse))(p)
+        for name in ("b", "t_stop", "U"):
+            expected = np.moveaxis(np.asarray(getattr(J, name)), -1, 0)
+            got = np.asarray(getattr(batched[1], name))[k]
+            np.testing.assert_allclose(got, expected, rtol=0,
+                                       atol=1e-11 * max(np.max(np.abs(expected)), 1e-300))
 
 
 def test_float32_agrees_with_float64(record_property):

@@ -62,12 +62,15 @@ exactly those a computed block would give.
 Each block is a ``jax.checkpoint``, so reverse mode stores one profile per block rather than one
 per step and recomputes a block's steps on the way back.
 
-Derivatives: ``jax.grad``/``jax.jvp`` work through :func:`solve` as through any JAX code.
-:func:`solve_jvp` gives the derivatives along P directions in parameter space in one run, the P
-derivative profiles riding as rows 1..P of the same array as U through each step (one fused
-stencil for all rows; ``jax.jacfwd`` runs them as separate, slower kernels); the calibration uses
-it. Accuracy: first order in dt, second order in dZ for smooth solutions; the fitted orders are in
-the tests and ``docs/validation.md``.
+Derivatives: ``jax.grad``/``jax.jvp`` work through :func:`solve` as through any JAX code; the
+driver is written for values only. :func:`solve_jvp` is ``jax.jvp`` along P directions in
+parameter space; on a ``plan.adjoint = "forward"`` plan (the calibration's) a block's steps carry
+the P derivative profiles as rows 1..P of the same array as U (one fused stencil for all rows,
+where JAX's own linearisation runs them as separate, slower kernels:
+:func:`~jaxflow._pytree.derivative_rows`, whose rule is the steps' ``tangents`` form) and the
+blocks run in a while loop that ends at the stop, which reverse mode cannot transpose.
+Accuracy: first order in dt, second order in dZ for smooth solutions; the fitted orders are in the
+tests and ``docs/validation.md``.
 """
 
 from __future__ import annotations
@@ -79,7 +82,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxflow._pytree import along
+from jaxflow._pytree import along, derivative_rows
 from jaxflow.grid import Grid
 from jaxflow.observables import (
     BATCHED_INTERFACES,
@@ -296,7 +299,7 @@ def implicit_step(X, n, scene, aux, tangents=None):
 @functools.partial(jax.jit, static_argnames="plan")
 def solve(scene, plan):
     """Run the projection scheme to ``plan.t_end``; see the module doc."""
-    return _run(scene, None, plan)[0]
+    return _run(scene, plan)
 
 
 @functools.partial(jax.jit, static_argnames="plan")
@@ -304,11 +307,42 @@ def solve_jvp(scene, tangents, plan):
     """:func:`solve` and its derivatives along P directions in parameter space, in forward mode.
 
     tangents: a Scene whose leaves carry a leading axis P, the derivatives of the scene's leaves
-    along each direction. Returns (Solution, a Solution of derivatives with a leading axis P).
-    Equal to ``jax.jvp`` of :func:`solve` along each direction, but the derivatives ride in the
-    same arrays as U through the steps.
+    along each direction. Returns (Solution, a Solution of derivatives with a leading axis P):
+    ``jax.jvp`` of :func:`solve` along each direction (:func:`~jaxflow._pytree.along`). On a
+    ``plan.adjoint = "forward"`` plan the steps carry the P derivative profiles as rows of the
+    same array as U (:func:`~jaxflow._pytree.derivative_rows`).
     """
-    return _run(scene, tangents, plan)
+    return along(lambda scene: _run(scene, plan), (scene,), (tangents,))
+
+
+def _block_steps(step, K, forward):
+    """The K steps of a block, (U -> (U after the block, the K profiles before the projection))
+    and (U, max U of the last STOP_SAMPLES profiles -> the same after the block), as functions of
+    rows (:func:`~jaxflow._pytree.derivative_rows`) on a forward plan; a reverse plan keeps the
+    plain functions, which reverse mode can transpose."""
+    def advance(X, n, scene, aux, tangents):
+        V = step(X, n, scene, aux, tangents)
+        return jnp.where(V[:1] > 0.0, V, 0.0), V
+
+    def full(values, i, scene, aux, tangents):
+        X_end, V = jax.lax.scan(lambda X, k: advance(X, i * K + k, scene, aux, tangents),
+                                values[0], jnp.arange(K, dtype=values[0].dtype))
+        return X_end, jnp.moveaxis(V, 1, 0)
+
+    def quiet(values, i, scene, aux, tangents):
+        def one(carry, k):
+            X, tops = carry
+            X = advance(X, i * K + k, scene, aux, tangents)[0]
+            return (X, jnp.concatenate([tops[:, 1:], X[:, -1:]], axis=1)), None
+        return jax.lax.scan(one, values, jnp.arange(K, dtype=values[0].dtype))[0]
+
+    if forward:
+        return derivative_rows(full), derivative_rows(quiet)
+
+    def plain(f):
+        return lambda values, i, scene, aux: tuple(
+            o[0] for o in f(tuple(v[None] for v in values), i, scene, aux, None))
+    return plain(full), plain(quiet)
 
 
 def _while_blocks(block, done, held, carry, n_blocks, per_block, dtype):
@@ -316,28 +350,17 @@ def _while_blocks(block, done, held, carry, n_blocks, per_block, dtype):
     "forward"``): no iteration at all past them, where the scan of the default driver still
     visits every planned block to skip it. Forward mode differentiates through it; reverse mode
     cannot. The b records of the blocks not run hold the last one, as the skip does."""
-    core, bufs, dbufs = carry
-    X = core[0]
-    P = X.shape[0] - 1
-    records = (jnp.zeros((n_blocks, per_block), dtype),
-               None if core[2] is None else jnp.zeros((n_blocks, P, per_block), dtype))
-
     def body(c):
-        carry, (rec, drec) = c
-        i = carry[0][3].astype(jnp.int32)
-        carry, (b, db) = block(carry, None, skipping=False)
-        rec = rec.at[i].set(b)
-        drec = None if db is None else drec.at[i].set(db)
-        return carry, (rec, drec)
+        carry, rec = c
+        i = carry[0][2].astype(jnp.int32)
+        carry, b = block(carry, None, skipping=False)
+        return carry, rec.at[i].set(b)
 
-    carry, (rec, drec) = jax.lax.while_loop(lambda c: ~done(c[0][0]), body, (carry, records))
-    (_, state, dstate, i), bufs, dbufs = carry
+    carry, rec = jax.lax.while_loop(lambda c: ~done(c[0][0]), body,
+                                    (carry, jnp.zeros((n_blocks, per_block), dtype)))
+    (_, state, i), bufs = carry
     ran = jnp.arange(n_blocks) < i
-    b, db = held(state, dstate)
-    rec = jnp.where(ran[:, None], rec, b)
-    if drec is not None:
-        drec = jnp.where(ran[:, None, None], drec, db[None, :, None])
-    return (state, dstate, bufs, dbufs), (rec, drec)
+    return (state, bufs), jnp.where(ran[:, None], rec, held(state))
 
 
 def _needed_steps(times, dt, n_last):
@@ -346,20 +369,18 @@ def _needed_steps(times, dt, n_last):
     return jnp.concatenate([lo, lo + 1]), lo
 
 
-def _run(scene, tangents, plan):
+def _run(scene, plan):
     dtype = jnp.dtype(plan.dtype)
-    cast = functools.partial(jax.tree_util.tree_map, lambda x: jnp.asarray(x, dtype))
-    scene = cast(scene)
-    dscene = None if tangents is None else cast(tangents)
+    scene = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), scene)
     nz, every, K = plan.nz, plan.record_every, plan.block
     n_blocks = plan.n_steps // K
     per_block = K if plan.track_lowest else K // every  # b values a block hands out
     interface = BATCHED_INTERFACES[plan.interface]
-    step = implicit_step if plan.stepping == "implicit" else explicit_step
+    steps, quiet_steps = _block_steps(
+        implicit_step if plan.stepping == "implicit" else explicit_step, K,
+        plan.adjoint == "forward")
 
-    aux, daux = along(lambda scene: prepare(scene, plan, dtype), (scene,),
-                      None if dscene is None else (dscene,))
-    step_tangents = None if tangents is None else (dscene, daux)
+    aux = prepare(scene, plan, dtype)
     dt0 = jax.lax.stop_gradient(aux.dt)
     # blocks this evaluation needs (<= n_blocks)
     n_run = blocks_needed(plan.t_end, K, dt0) if plan.adaptive else float(n_blocks)
@@ -389,10 +410,7 @@ def _run(scene, tangents, plan):
         return jax.tree_util.tree_map(lambda n, o: jnp.where(
             jnp.reshape(mask, mask.shape + (1,) * (n.ndim - mask.ndim)), n, o), new, old)
 
-    def source_min(scene, t):
-        return scene.source.future_minimum(scene, t)
-
-    def curvature(scene, aux, b_prev, times):
+    def curvature(b_prev, times):
         """C0 of eq. (32) of each row, from S at the interface recorded at the end of the
         previous block (or at the bed, if S there is larger and positive); 0 where S <= 0 at the
         bed: no static layer there (eq. 11)."""
@@ -405,18 +423,12 @@ def _run(scene, tangents, plan):
                                                 jnp.where(flowing, S_i, 1.0))
         return jnp.where(flowing, resolved_curvature(C0, shear0, aux.dz), 0.0)
 
-    def locate(U, C0, scene):
+    def locate(U, C0):
         """b of each row of U with its C0; b = 0 where C0 = 0 (no static layer)."""
         flowing = C0 > 0.0
         return jnp.where(flowing, interface(U, scene.h, jnp.where(flowing, C0, 1.0)), 0.0)
 
-    def body(i, scene, aux):
-        def advance(X, k):
-            V = step(X, i * K + k, scene, aux, step_tangents)
-            return jnp.where(V[:1] > 0.0, V, 0.0), V
-        return advance
-
-    def observe(state, V, scene, aux, i, positions, holds):
+    def observe(state, V, i, positions, holds):
         """The block's stop, b records and observations, from its K profiles V before the
         projection (the profile after step k is max(V[k], 0))."""
         m_last, t_stop, b_prev = state
@@ -426,8 +438,8 @@ def _run(scene, tangents, plan):
         stops = (m_before > 0.0) & (m1 <= 0.0)
         k = K - 1 - jnp.argmax(stops[::-1])  # the last one: the layer may start again (S < 0)
         # max U (the top cell: U increases with Z) of the STOP_SAMPLES profiles up to the stop's
-        # step and of that step's profile before the projection, with their derivatives: the
-        # stop's dense output (observables.dense_crossing)
+        # step and of that step's profile before the projection: the stop's dense output
+        # (observables.dense_crossing)
         tops = jnp.concatenate([m_last, V[:, -1]])
         n = i * K + k  # the step from the last moving profile U^n
         window = jax.lax.dynamic_slice(tops, (k,), (STOP_SAMPLES + 1,))
@@ -436,16 +448,16 @@ def _run(scene, tangents, plan):
         t_stop = jnp.where(at_rest, jnp.where(jnp.any(stops), crossing, t_stop), jnp.inf)
         U = jnp.maximum(V, 0.0)
         times = (i * K + jnp.arange(1, K + 1, dtype=dtype)) * dt
-        C0 = curvature(scene, aux, b_prev, times)
+        C0 = curvature(b_prev, times)
         b_all = None
         if plan.track_lowest:  # b at every step: the lowest interface whatever the cadence
-            b_out = b_all = locate(U, C0, scene)
+            b_out = b_all = locate(U, C0)
         else:
             rec = slice(every - 1, None, every)
-            b_out = locate(U[rec], C0[rec], scene)
+            b_out = locate(U[rec], C0[rec])
 
         def formed(U, C0):  # the observations formed in the block, at their positions in it
-            block = Block(U=U, C0=C0, b=b_all, locate=lambda U, C0: locate(U, C0, scene))
+            block = Block(U=U, C0=C0, b=b_all, locate=locate)
             return tuple(r.of_block(block)[pos] for r, pos, keep
                          in zip(obs, positions, stored, strict=True) if not keep)
         inside = formed(U, C0) if b_all is not None else jax.lax.cond(
@@ -455,41 +467,30 @@ def _run(scene, tangents, plan):
         inside = iter(inside)
         values = tuple((U[pos], C0[pos]) if keep else next(inside)
                        for pos, keep in zip(positions, stored, strict=True))
-        return ((jnp.maximum(tops[-STOP_SAMPLES:], 0.0), t_stop, b_out[-1]), (b_out, values))
+        return (jnp.maximum(tops[-STOP_SAMPLES:], 0.0), t_stop, b_out[-1]), (b_out, values)
 
-    def observe_end(state, U_end, tops, scene, aux, i):
+    def observe_end(state, U_end, tops, i):
         """:func:`observe` for a block without a stop or an observation inside it: b at its end
         (``tops``: max U of its last STOP_SAMPLES profiles)."""
         _, t_stop, b_prev = state
-        t = ((i + 1) * K) * aux.dt
-        C0 = curvature(scene, aux, b_prev, t[None])
-        b = locate(U_end[None], C0, scene)
+        C0 = curvature(b_prev, (((i + 1) * K) * aux.dt)[None])
+        b = locate(U_end[None], C0)
         moving = jnp.max(U_end) > 0.0
-        return ((tops, jnp.where(moving, jnp.inf, t_stop), b[-1]), (b, fills(b[-1])))
-
-    def tangents_of(dstate, *extra):
-        return None if tangents is None else (dstate, *extra, dscene, daux)
+        return (tops, jnp.where(moving, jnp.inf, t_stop), b[-1]), (b, fills(b[-1]))
 
     def full_block(core, positions, holds):
-        X, state, dstate, i = core
-        X_end, V = jax.lax.scan(body(i, scene, aux), X, jnp.arange(K, dtype=dtype))
-        (state, out), dots = along(
-            lambda state, V, scene, aux: observe(state, V, scene, aux, i, positions, holds),
-            (state, V[:, 0], scene, aux), tangents_of(dstate, jnp.moveaxis(V[:, 1:], 1, 0)))
-        dstate, dout = (None, None) if dots is None else dots
-        return (X_end, state, dstate, i + 1), (out, dout)
+        U, state, i = core
+        U_end, V = steps((U,), i, scene, aux)
+        state, out = observe(state, V, i, positions, holds)
+        return (U_end, state, i + 1), out
 
     def quiet_block(core, ends):
         """A block without an observation or the stop inside it: its last profile alone (and the
-        top cells of its last STOP_SAMPLES, rows as in X)."""
-        _, state, dstate, i = core
-        X_end, tops = ends
-        (state, out), dots = along(
-            lambda state, U, tops, scene, aux: observe_end(state, U, tops, scene, aux, i),
-            (state, X_end[0], tops[:, 0], scene, aux),
-            tangents_of(dstate, X_end[1:], tops[:, 1:].T))
-        dstate, dout = (None, None) if dots is None else dots
-        return (X_end, state, dstate, i + 1), (out, dout)
+        top cells of its last STOP_SAMPLES)."""
+        _, state, i = core
+        U_end, tops = ends
+        state, out = observe_end(state, U_end, tops, i)
+        return (U_end, state, i + 1), out
 
     @jax.checkpoint
     def run_block(core, positions, holds):
@@ -498,48 +499,36 @@ def _run(scene, tangents, plan):
         the last profile; a block where the layer turns out to have stopped is run again in full."""
         if every < K or plan.track_lowest:
             return full_block(core, positions, holds)
-        X, state, dstate, i = core
-        # the top cells of the last STOP_SAMPLES profiles ride along (rows as in X), for the stop's
-        # dense output should the layer stop early in the next block
-        tops = state[0][:, None] if dstate is None else jnp.concatenate(
-            [state[0][:, None], dstate[0].T], axis=1)
-
-        def quiet_steps(X, tops):
-            def advance(carry, k):
-                X, tops = carry
-                X = body(i, scene, aux)(X, k)[0]
-                return (X, jnp.concatenate([tops[1:], X[None, :, -1]])), None
-            return jax.lax.scan(advance, (X, tops), jnp.arange(K, dtype=dtype))[0]
-        ends = jax.lax.cond(holds, lambda X, tops: (X, tops), quiet_steps, X, tops)
-        stopped = (state[0][-1] > 0.0) & (jnp.max(ends[0][0]) <= 0.0)
+        U, state, i = core
+        # the top cells of the last STOP_SAMPLES profiles ride along, for the stop's dense output
+        # should the layer stop early in the next block
+        ends = jax.lax.cond(holds, lambda U, tops: (U, tops),
+                            lambda U, tops: quiet_steps((U, tops), i, scene, aux), U, state[0])
+        stopped = (state[0][-1] > 0.0) & (jnp.max(ends[0]) <= 0.0)
         return jax.lax.cond(holds | stopped,
                             lambda core, ends: full_block(core, positions, holds),
                             quiet_block, core, ends)
 
+    def held(state):
+        """b where no block runs: h after the stop, else the last b."""
+        return jnp.where(jnp.isfinite(state[1]), scene.h, state[2])
+
     def skip_block(core, positions, holds):
         """A block after the stop (S >= 0 from now on, so U = 0 stays 0 and b = h) or past the
         end this evaluation needs: nothing computed, b held."""
-        X, state, dstate, i = core
-        b, db = held(state, dstate)
-        out, dout = along(lambda b: (jnp.full(per_block, b, dtype), fills(b)), (b,),
-                          None if tangents is None else (db,))
-        return (X, state, dstate, i + 1), (out, dout)
-
-    def held(state, dstate):
-        """b (and its derivatives) where no block runs: h after the stop, else the last b."""
-        stopped = jnp.isfinite(state[1])
-        b = jnp.where(stopped, scene.h, state[2])
-        return b, None if dstate is None else jnp.where(stopped, dscene.h, dstate[2])
+        U, state, i = core
+        b = held(state)
+        return (U, state, i + 1), (jnp.full(per_block, b, dtype), fills(b))
 
     def done(core):
         """Past the end this evaluation needs, or stopped with S >= 0 from now on."""
-        i, t_stop = core[3], core[1][1]
-        stopped = jnp.isfinite(t_stop) & (source_min(scene, i * K * dt0) >= 0.0)
+        i, t_stop = core[2], core[1][1]
+        stopped = jnp.isfinite(t_stop) & (scene.source.future_minimum(scene, i * K * dt0) >= 0.0)
         return (i >= n_run) | (stopped if plan.stop_early else False)
 
     def block(carry, _, skipping=True):
-        core, bufs, dbufs = carry
-        i = core[3]
+        core, bufs = carry
+        i = core[2]
         positions, inside = [], []
         for need, _ in needs:
             pos = need - 1 - (i * K).astype(jnp.int32)
@@ -547,69 +536,49 @@ def _run(scene, tangents, plan):
             positions.append(jnp.clip(pos, 0, K - 1))
         holds = jnp.any(jnp.concatenate([jnp.zeros(1, bool), *inside]))
         if skipping:
-            core, (out, dout) = jax.lax.cond(done(core), skip_block, run_block, core, positions,
+            core, (b, values) = jax.lax.cond(done(core), skip_block, run_block, core, positions,
                                              holds)
         else:
-            core, (out, dout) = run_block(core, positions, holds)
-        b, values = out
+            core, (b, values) = run_block(core, positions, holds)
 
-        def write(bufs, dbufs):  # outside the conditionals, so that buffers update in place
-            bufs = tuple(masked(m, v, buf) for m, v, buf in zip(inside, values, bufs,
-                                                                strict=True))
-            if dout is not None:
-                dbufs = tuple(masked(m[None], v, buf) for m, v, buf in zip(inside, dout[1], dbufs,
-                                                                            strict=True))
-            return bufs, dbufs
-        bufs, dbufs = jax.lax.cond(holds, write, lambda *b: b, bufs, dbufs)
-        return (core, bufs, dbufs), (b, None if dout is None else dout[0])
+        def write(bufs):  # outside the conditionals, so that buffers update in place
+            return tuple(masked(m, v, buf) for m, v, buf in zip(inside, values, bufs, strict=True))
+        return (core, jax.lax.cond(holds, write, lambda b: b, bufs)), b
 
-    def start(scene, aux):
-        U0 = scene.initial_velocity(aux.Z)
-        # A flowing layer thinner than half a cell leaves every sampled U^0 at 0: at rest from
-        # t = 0 (until S turns negative, if it does).
-        at_rest = (jnp.max(U0) <= 0.0) & (scene.source_at(0.0, scene.h) > 0.0)
-        # entries never written are after the stop: U = 0, b = h; those at t = 0 are set at
-        # the end, from the initial state (b0 exact)
-        return U0, (jnp.full(STOP_SAMPLES, U0[-1]), jnp.where(at_rest, 0.0, jnp.inf).astype(dtype),
-                    scene.b0), fills(scene.h)
-
-    (U0, state, bufs), dots = along(start, (scene, aux), None if tangents is None else (
-        dscene, daux))
-    X = U0[None] if dots is None else jnp.concatenate([U0[None], dots[0]])
-    dstate, dbufs = (None, None) if dots is None else dots[1:]
-    carry = ((X, state, dstate, jnp.zeros((), dtype)), bufs, dbufs)
+    U0 = scene.initial_velocity(aux.Z)
+    # A flowing layer thinner than half a cell leaves every sampled U^0 at 0: at rest from t = 0
+    # (until S turns negative, if it does).
+    at_rest = (jnp.max(U0) <= 0.0) & (scene.source_at(0.0, scene.h) > 0.0)
+    # entries never written are after the stop: U = 0, b = h; those at t = 0 are set at the end,
+    # from the initial state (b0 exact)
+    state = (jnp.full(STOP_SAMPLES, U0[-1]), jnp.where(at_rest, 0.0, jnp.inf).astype(dtype),
+             scene.b0)
+    carry = ((U0, state, jnp.zeros((), dtype)), fills(scene.h))
     if plan.adjoint == "reverse":
-        ((_, state, dstate, _), bufs, dbufs), (b, db) = jax.lax.scan(block, carry, None,
-                                                                     length=n_blocks)
+        ((_, state, _), bufs), b = jax.lax.scan(block, carry, None, length=n_blocks)
     else:
-        (state, dstate, bufs, dbufs), (b, db) = _while_blocks(block, done, held, carry,
-                                                              n_blocks, per_block, dtype)
+        (state, bufs), b = _while_blocks(block, done, held, carry, n_blocks, per_block, dtype)
 
-    def finish(t_stop, bufs, b, scene, aux):
-        dt = aux.dt
-        b = jnp.concatenate([scene.b0[None], b.reshape(-1)])  # the initial interface is exact
-        if plan.track_lowest:  # b of every step: the lowest of them, then the records
-            t_c, b_min = lowest_interface(jnp.arange(b.shape[0], dtype=dtype) * dt, b)
-            b = b[::every]
-        t = jnp.arange(plan.n_records + 1, dtype=dtype) * (dt * every)
-        if not plan.track_lowest:
-            t_c, b_min = lowest_interface(t, b)
-        initial = Block(U=scene.initial_velocity(aux.Z)[None], C0=jnp.ones(1, dtype),
-                        b=scene.b0[None], locate=None)  # the initial interface is exact
-        observed = {}
-        for r, times, (need, lo), keep, buf in zip(obs, obs_times, needs, stored, bufs,
-                                                    strict=True):
-            if keep:
-                U, C0 = buf
-                buf = r.of_block(Block(U=U, C0=C0, b=None,
-                                       locate=lambda U, C0: locate(U, C0, scene)))
-            v = masked(need == 0, jnp.broadcast_to(r.of_block(initial), buf.shape), buf)
-            w = jnp.clip(times / dt - lo, 0.0, 1.0).reshape((-1,) + (1,) * (v.ndim - 1))
-            n = lo.shape[0]
-            observed[r.field] = (1.0 - w) * v[:n] + w * v[n:]
-        return Solution.build(
-            plan, t=t, b=b, t_stop=t_stop, Z=aux.Z, U=None, lowest=(t_c, b_min),
-            courant=2.0 * scene.rheology.viscosity_bound(scene) * dt / aux.dz**2, dt=dt,
-            observed=observed)
-    return along(finish, (state[1], bufs, b, scene, aux), None if tangents is None else (
-        dstate[1], dbufs, jnp.moveaxis(db, 1, 0), dscene, daux))
+    dt = aux.dt
+    b = jnp.concatenate([scene.b0[None], b.reshape(-1)])  # the initial interface is exact
+    if plan.track_lowest:  # b of every step: the lowest of them, then the records
+        t_c, b_min = lowest_interface(jnp.arange(b.shape[0], dtype=dtype) * dt, b)
+        b = b[::every]
+    t = jnp.arange(plan.n_records + 1, dtype=dtype) * (dt * every)
+    if not plan.track_lowest:
+        t_c, b_min = lowest_interface(t, b)
+    initial = Block(U=U0[None], C0=jnp.ones(1, dtype), b=scene.b0[None],
+                    locate=None)  # the initial interface is exact
+    observed = {}
+    for r, times, (need, lo), keep, buf in zip(obs, obs_times, needs, stored, bufs, strict=True):
+        if keep:
+            U, C0 = buf
+            buf = r.of_block(Block(U=U, C0=C0, b=None, locate=locate))
+        v = masked(need == 0, jnp.broadcast_to(r.of_block(initial), buf.shape), buf)
+        w = jnp.clip(times / dt - lo, 0.0, 1.0).reshape((-1,) + (1,) * (v.ndim - 1))
+        n = lo.shape[0]
+        observed[r.field] = (1.0 - w) * v[:n] + w * v[n:]
+    return Solution.build(
+        plan, t=t, b=b, t_stop=state[1], Z=aux.Z, U=None, lowest=(t_c, b_min),
+        courant=2.0 * scene.rheology.viscosity_bound(scene) * dt / aux.dz**2, dt=dt,
+        observed=observed)
