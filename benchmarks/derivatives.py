@@ -28,6 +28,7 @@ import numpy as np
 
 import jaxflow as jf
 from jaxflow.convergence import fitted_order
+from jaxflow.observables import WindowedInterface
 
 jax.config.update("jax_enable_x64", True)  # this script differentiates in float64
 
@@ -35,6 +36,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 SIZES = (50, 100, 200, 400)
 POINTS = 61
 H = 0.02
+SPEED = 0.0098  # m/s: db/dt of the default scene at 0.3 s (nz = 50..400 records), for the windows
 
 
 def window_error(f, p0, half, degree):
@@ -71,6 +73,30 @@ def cases():
         slope = abs(float(jax.grad(f)(5e-5)))
         return f, 5e-5, 1.5 * (H / nz) / slope, 3, H / nz
 
+    def b_windowed(nz):  # the same, averaged over a Hann window of +-3 cells of travel
+        obs = WindowedInterface((0.3,), "bw", half_width=3 * (H / nz) / SPEED, points=97)
+        plan = jf.plan(constant(6e-5), nz=nz, t_end=0.5, samples=(0.3,), observe=(obs,))
+        f = lambda nu: jf.simulate(constant(nu), plan=plan).observed["bw"][0]  # noqa: E731
+        slope = abs(float(jax.grad(f)(5e-5)))
+        return f, 5e-5, 1.5 * (H / nz) / slope, 3, H / nz
+
+    def misfit(window):  # chi-square of b at 12 times against data made at nu = 4e-5
+        times = tuple(np.linspace(0.05, 0.6, 12).tolist())
+
+        def build(nz):
+            obs = () if not window else (WindowedInterface(
+                times, "bw", half_width=3 * (H / nz) / SPEED, points=97),)
+            plan = jf.plan(constant(5.5e-5), nz=nz, t_end=0.7, samples=times, observe=obs)
+            data = np.asarray(jf.simulate(constant(4e-5), nz=400, t_end=0.7,
+                                          samples=times).sample_b)
+
+            def f(nu):
+                sol = jf.simulate(constant(nu), plan=plan)
+                b = sol.observed["bw"] if window else sol.sample_b
+                return jnp.sum(((b - data) / 1e-4) ** 2)
+            return f, 5e-5, 0.05 * 5e-5, 4, 1.0
+        return build
+
     def lowest(field):
         def build(nz):
             plan = jf.plan(constant(5.5e-5), nz=nz, t_end=1.0)
@@ -86,7 +112,11 @@ def cases():
         return f, 28.0, 0.25, 4, plan.dt
 
     return [("t_stop wrt nu", "steps", t_stop_nu), ("t_stop wrt delta", "steps", t_stop_delta),
-            ("b(0.3 s) wrt nu", "cells", b_at), ("t_c wrt nu", "steps", lowest("t_c")),
+            ("b(0.3 s) wrt nu", "cells", b_at),
+            ("b(0.3 s), +-3-cell window, wrt nu", "cells", b_windowed),
+            ("misfit of b at 12 times wrt nu", "chi2", misfit(False)),
+            ("the same, +-3-cell windows", "chi2", misfit(True)),
+            ("t_c wrt nu", "steps", lowest("t_c")),
             ("b_min wrt nu", "cells", lowest("b_min")),
             ("t_stop wrt mu2_deg (mu(I))", "steps", mu_i_t_stop)]
 
@@ -125,8 +155,11 @@ def main():
     for r in rows:
         lines.append(f"| {r['quantity']} | {r['nz']} | {r['rms']:.3%} | {r['max']:.3%} | "
                      f"{r['wiggle']:.4f} {r['wiggle_unit']} | {r['order']:.2f} |")
-    lines += ["", "Windows: nu +-5% (t_stop, t_c, b_min), +-1.5 cells of interface travel "
-              "(b at 0.3 s), delta +-0.1 deg, mu2 +-0.25 deg.", ""]
+    lines += ["", "Windows of the parameter: nu +-5% (t_stop, t_c, b_min, misfits), +-1.5 cells "
+              "of interface travel (b at 0.3 s), delta +-0.1 deg, mu2 +-0.25 deg. Time windows of "
+              "b (observables.WindowedInterface): Hann weight over +-3 cells of interface travel "
+              "(half-width 3 dZ / 0.0098 m/s), 97 nodes. The misfit: b at 12 times in "
+              "[0.05, 0.6] s against b of an nz = 400 run at nu = 4e-5, sigma = 1e-4 m.", ""]
     (ROOT / "docs" / "derivatives.md").write_text("\n".join(lines))
 
 

@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxflow._numerics import safe_sqrt
 
@@ -300,6 +301,14 @@ class AtTimes:
     def of_block(self, block: Block):
         raise NotImplementedError
 
+    def nodes(self):
+        """The times [s] the driver evaluates ``of_block`` at (the observation's own times)."""
+        return self.times
+
+    def combine(self, values):
+        """The result from the values at :meth:`nodes` (as they are)."""
+        return values
+
 
 class Profiles(AtTimes):
     """U(Z) at the times (``Solution.U``)."""
@@ -314,6 +323,47 @@ class Interface(AtTimes):
 
     def of_block(self, block):
         return block.b if block.b is not None else block.locate(block.U, block.C0)
+
+
+@dataclasses.dataclass(frozen=True)
+class WindowedInterface(Interface):
+    """b averaged over a time window around each time, with a Hann (cos^2) weight [m].
+
+    The reconstructed b(t) of the projection scheme wiggles by a few hundredths of a cell each
+    time the interface crosses a cell, and the derivative of b at a fixed time with respect to the
+    parameters carries that wiggle at full size, whatever the grid (``docs/derivatives.md``). A
+    window spanning a few cells of interface travel averages the wiggle out; its cost is the bias
+    of any smoothing, about 0.13 ``half_width``^2 b''(t) (the Hann weight's variance), which a
+    window of a few cells makes smaller than a cell where b(t) is smooth. ``half_width`` [s]
+    (> 0), ``points``: nodes per window (odd, >= 5; the ends carry no weight); the window is
+    shortened to fit in t >= 0 (at t = 0 it is b0, exact). Choose the width from the interface's
+    speed: ``benchmarks/derivatives.py`` uses 3 cells of travel.
+    """
+
+    half_width: float = 0.0
+    points: int = 33
+
+    def _offsets(self):
+        x = np.linspace(-1.0, 1.0, self.points)
+        w = np.cos(0.5 * np.pi * x) ** 2
+        t = np.asarray(self.times, float)
+        half = np.minimum(self.half_width, t)
+        return t[:, None] + half[:, None] * x[None], w / w.sum()
+
+    def __post_init__(self):
+        if not (isinstance(self.half_width, (int, float)) and 0.0 < self.half_width < np.inf):
+            raise ValueError(f"WindowedInterface: half_width = {self.half_width!r} s; valid range "
+                             "0 < half_width < inf")
+        if not (isinstance(self.points, int) and self.points >= 5 and self.points % 2 == 1):
+            raise ValueError(f"WindowedInterface: points = {self.points!r}; valid: an odd "
+                             "integer >= 5")
+
+    def nodes(self):
+        return tuple(self._offsets()[0].ravel().tolist())
+
+    def combine(self, values):
+        weights = self._offsets()[1]
+        return values.reshape(len(self.times), self.points) @ weights.astype(values.dtype)
 
 
 def requests(plan):

@@ -84,3 +84,70 @@ def test_the_lowest_interface_moves_on_continuously_when_it_reaches_the_bed():
     central = (t_c[inner + 1] - t_c[inner - 1]) / (nus[inner + 1] - nus[inner - 1])
     np.testing.assert_allclose(g[inner], central, rtol=0.1)
     assert np.all(g[inner] > 1e3)  # s per m^2/s: the bed time moves, it is not stuck at a sample
+
+
+def windowed_b_derivative_error(nz, cells=3.0, points=97):
+    """rms relative error of d b(0.3 s)/d nu over +-1.5 cells of interface travel, for b plain
+    (sample_b) and averaged over a Hann window of +-``cells`` cells of travel
+    (observables.WindowedInterface); the reference is the derivative of a cubic fitted to 41
+    values. Returns (plain, windowed, windowed b - plain b at nu = NU in cells)."""
+    from jaxflow.observables import WindowedInterface
+
+    scene = jf.Scene.from_degrees(22.0)
+
+    def of(nu):
+        return scene.replace(rheology=jf.ConstantViscosity(nu))
+    dz = float(scene.h) / nz
+    speed = 0.0098  # m/s: db/dt at 0.3 s (fitted to the records of an nz = 50..400 run)
+    obs = WindowedInterface((0.3,), "bw", half_width=cells * dz / speed, points=points)
+    plan = jf.plan(of(1.2 * NU), nz=nz, t_end=0.5, samples=(0.3,), observe=(obs,))
+
+    def both(nu):
+        sol = jf.simulate(of(nu), plan=plan)
+        return jnp.stack([sol.sample_b[0], sol.observed["bw"][0]])
+    slope = abs(float(jax.jacfwd(both)(NU)[0]))
+    half = 1.5 * dz / slope
+    nus = NU + np.linspace(-half, half, POINTS)
+    v = np.asarray(jax.jit(jax.vmap(both))(jnp.asarray(nus)))
+    g = np.asarray(jax.jit(jax.vmap(jax.jacfwd(both)))(jnp.asarray(nus)))
+    x = (nus - NU) / half
+    errors = []
+    for k in range(2):
+        ref = np.polyval(np.polyder(np.polyfit(x, v[:, k], 3)), x) / half
+        errors.append(float(np.sqrt(np.mean(((g[:, k] - ref) / np.mean(np.abs(ref))) ** 2))))
+    middle = POINTS // 2
+    return errors[0], errors[1], float(v[middle, 1] - v[middle, 0]) / dz
+
+
+def test_a_window_of_a_few_cells_removes_the_interface_wiggle_from_the_derivative():
+    # The plain b(0.3 s) derivative wiggles each time the interface crosses a cell: measured
+    # 6.3% and 6.8% rms at nz = 50 and 100, at every nz alike (docs/derivatives.md). Averaged
+    # over +-3 cells of travel (97 nodes) it is measured 0.25% and 0.11%. Bounds: the issue's 1%
+    # for the windowed derivative; 3% for the plain one, so that the test fails if the wiggle the
+    # window removes is no longer there to remove (the test would then prove nothing). The
+    # window's bias (0.13 half_width^2 b'') is measured 0.06 and 0.04 cell: bound 0.2 cell.
+    for nz in (50, 100):
+        plain, windowed, bias = windowed_b_derivative_error(nz)
+        assert windowed < 1e-2, (nz, windowed)
+        assert plain > 3e-2, (nz, plain)
+        assert abs(bias) < 0.2, (nz, bias)
+
+
+def test_a_windowed_interface_is_the_weighted_mean_of_b():
+    # Exact scheme, linear profile, inviscid: b(t) = b0 + S t / alpha is linear in t until the
+    # stop, and a symmetric weight leaves a linear function unchanged, so the windowed b equals
+    # b itself to round-off (1e-15 m); the window is shortened at t = 0.01 s (its half-width
+    # there is 0.01 s), and at t = 0 it is b0.
+    from jaxflow import analytic
+    from jaxflow.observables import WindowedInterface
+
+    scene = jf.Scene.from_degrees(22.0, rheology=jf.Inviscid())
+    times = (0.0, 0.01, 0.2, 0.5)
+    obs = WindowedInterface(times, "bw", half_width=0.05, points=9)
+    sol = jf.simulate(scene, plan=jf.plan(scene, observe=(obs,), t_end=1.0))
+    expected = np.asarray(analytic.interface(scene, jnp.asarray(times)))
+    np.testing.assert_allclose(np.asarray(sol.observed["bw"]), expected, rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="half_width = 0.0 s"):
+        WindowedInterface(times, "bw", half_width=0.0)
+    with pytest.raises(ValueError, match="points = 4"):
+        WindowedInterface(times, "bw", half_width=0.01, points=4)

@@ -387,7 +387,7 @@ def _run(scene, plan):
 
     # the observations (jaxflow.observables.AtTimes): the two steps around each of their times
     obs = requests(plan)
-    obs_times = [jnp.asarray(r.times, dtype) for r in obs]
+    obs_times = [jnp.asarray(r.nodes(), dtype) for r in obs]
     needs = [_needed_steps(times, dt0, n_run * K) for times in obs_times]
     # an observation whose rows take no more memory than a block's profiles stores them (and
     # their C0) and is formed once at the end; any other is formed in the blocks that hold its
@@ -577,7 +577,7 @@ def _run(scene, plan):
         v = masked(need == 0, jnp.broadcast_to(r.of_block(initial), buf.shape), buf)
         w = jnp.clip(times / dt - lo, 0.0, 1.0).reshape((-1,) + (1,) * (v.ndim - 1))
         n = lo.shape[0]
-        observed[r.field] = (1.0 - w) * v[:n] + w * v[n:]
+        observed[r.field] = r.combine((1.0 - w) * v[:n] + w * v[n:])
     return Solution.build(
         plan, t=t, b=b, t_stop=state[1], Z=aux.Z, U=None, lowest=(t_c, b_min),
         courant=2.0 * scene.rheology.viscosity_bound(scene) * dt / aux.dz**2, dt=dt,
