@@ -335,25 +335,31 @@ class WindowedInterface(Interface):
     window spanning a few cells of interface travel averages the wiggle out; its cost is the bias
     of any smoothing, about 0.13 ``half_width``^2 b''(t) (the Hann weight's variance), which a
     window of a few cells makes smaller than a cell where b(t) is smooth. ``half_width`` [s]
-    (> 0), ``points``: nodes per window (odd, >= 5; the ends carry no weight); the window is
-    shortened to fit in t >= 0 (at t = 0 it is b0, exact). Choose the width from the interface's
-    speed: ``benchmarks/derivatives.py`` uses 3 cells of travel.
+    (> 0; one for all times or one per time), ``points``: nodes per window (odd, >= 5; the ends
+    carry no weight); the window is shortened to fit in t >= 0 (at t = 0 it is b0, exact). Choose
+    the width from the interface's speed: ``benchmarks/derivatives.py`` uses 3 cells of travel,
+    as does a campaign's ``interface_window = 3``.
     """
 
-    half_width: float = 0.0
+    half_width: float | tuple = 0.0
     points: int = 33
 
     def _offsets(self):
         x = np.linspace(-1.0, 1.0, self.points)
         w = np.cos(0.5 * np.pi * x) ** 2
         t = np.asarray(self.times, float)
-        half = np.minimum(self.half_width, t)
+        half = np.minimum(np.asarray(self.half_width, float), t)
         return t[:, None] + half[:, None] * x[None], w / w.sum()
 
     def __post_init__(self):
-        if not (isinstance(self.half_width, (int, float)) and 0.0 < self.half_width < np.inf):
-            raise ValueError(f"WindowedInterface: half_width = {self.half_width!r} s; valid range "
-                             "0 < half_width < inf")
+        widths = np.atleast_1d(np.asarray(self.half_width, dtype=object))
+        for w in widths:
+            if not (isinstance(w, (int, float)) and 0.0 < w < np.inf):
+                raise ValueError(f"WindowedInterface: half_width = {w!r} s; valid range "
+                                 "0 < half_width < inf")
+        if widths.size not in (1, len(self.times)):
+            raise ValueError(f"WindowedInterface: {widths.size} half-widths for "
+                             f"{len(self.times)} times; give one, or one per time")
         if not (isinstance(self.points, int) and self.points >= 5 and self.points % 2 == 1):
             raise ValueError(f"WindowedInterface: points = {self.points!r}; valid: an odd "
                              "integer >= 5")

@@ -125,11 +125,15 @@ def test_campaign_errors_exit_2_with_one_line(tmp_path, capsys):
 
 # ---- gradients of the misfit ------------------------------------------------------------------
 
-@pytest.fixture(scope="module", params=["constant", "mu-i"])
+@pytest.fixture(scope="module", params=["constant", "constant-window", "mu-i"])
 def misfit(request, tmp_path_factory):
+    # constant-window: b compared with b averaged over +-3 cells of interface travel
+    # (interface_window, observables.WindowedInterface)
     tmp = tmp_path_factory.mktemp(request.param)
-    if request.param == "constant":
+    if request.param.startswith("constant"):
         text, dataset = CAMPAIGN, SYNTH / "constant_nu"
+        if request.param == "constant-window":
+            text = text.replace("nz = 20\n", "nz = 20\ninterface_window = 3\n")
     else:
         text = (CAMPAIGN.replace('"constant"', '"mu-i"')
                 .replace("nu = {{ initial = 3e-5, bounds = [1e-5, 1e-4] }}",
@@ -243,3 +247,27 @@ def test_the_shipped_data_sets_load():
     assert not real.synthetic
     assert [o.value for o in real.stopping_time] == [0.94, 1.3, 3.3]  # Table 1, experiments
     shutil.rmtree(ROOT / "data" / "lusso2017" / "__pycache__", ignore_errors=True)
+
+
+def test_interface_window_widths_follow_the_data_and_bad_values_are_refused(tmp_path, capsys):
+    # The half-widths are interface_window cells of travel at the data's own speed: the b data of
+    # the synthetic twin rise by about 7.6 mm in 0.78 s at 22 deg, so at nz = 20 (1 mm cells) three
+    # cells are a few tenths of a second at most and never more than a quarter of the curve's span.
+    text = CAMPAIGN.replace("nz = 20\n", "nz = 20\ninterface_window = 3\n")
+    m = Misfit(load_campaign(campaign_file(tmp_path, text)))
+    for g in m.groups:
+        (obs,) = g["plan"].observe
+        t = np.asarray(obs.times)
+        o = g["interface"][0]
+        span = float(np.max(o.t) - np.min(o.t))
+        widths = np.asarray(obs.half_width)
+        assert widths.shape == t.shape and np.all(widths > 0) and np.all(widths <= 0.25 * span)
+        speed = 3 * 0.02 / 20 / widths  # the speed each width was set from (where not capped)
+        uncapped = widths < 0.25 * span
+        observed = np.gradient(np.asarray(o.b), np.asarray(o.t))
+        # within a factor 3 of the raw finite-difference speed (noisy data), where not capped
+        ratio = speed[uncapped] / np.maximum(np.abs(observed[uncapped]), 1e-12)
+        assert np.all((ratio > 1 / 3) & (ratio < 3)), ratio
+    bad = CAMPAIGN.replace("nz = 20\n", "nz = 20\ninterface_window = -1\n")
+    with pytest.raises(ValueError, match=r"interface_window = -1 in \[campaign\] is out of range"):
+        load_campaign(campaign_file(tmp_path, bad))

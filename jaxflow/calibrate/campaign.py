@@ -32,6 +32,7 @@ RHEOLOGY_ONLY = {p.name: name for name, cls in RHEOLOGIES.items() for p in cls.p
 #: what data resolve (the mu(I) twin's sigma of mu2 is 0.012 deg) that keeps tan(mu2) - tan(delta)
 #: 1.7e-5 or more, above the round-off of the tangents by eleven orders
 MU2_GAP_DEG = 1e-3
+MAX_WINDOW_CELLS = 50.0  # interface_window: half-width in cells of interface travel, at most
 MESSAGE = 330  # characters at most of a planning error quoted after the campaign's file and line
 
 
@@ -77,6 +78,7 @@ class Campaign:
     stepping: str = "explicit"
     starts: int = 1
     seed: int = 0
+    interface_window: float = 0.0
 
     @property
     def names(self):
@@ -92,7 +94,7 @@ def load_campaign(path) -> Campaign:
     if not isinstance(head, dict):
         toml.fail("campaign", "the campaign file needs a [campaign] table")
     toml.check_keys(head, ("dataset", "rheology", "scheme", "preset", "nz", "courant", "stepping",
-                           "description"), "[campaign]")
+                           "interface_window", "description"), "[campaign]")
     if not isinstance(head.get("dataset"), str):
         toml.fail("campaign", "[campaign] needs 'dataset', the data set folder (relative to "
                   "this file)")
@@ -126,6 +128,11 @@ def load_campaign(path) -> Campaign:
     courant = toml.number(head, "courant", "[campaign]", 0.0,
                           1.0 if stepping == "explicit" else MAX_IMPLICIT_COURANT,
                           required=False, default=PRESETS[preset]["courant"], low_open=True)
+
+    # b(t) data compared with b averaged over a time window of this many cells of interface
+    # travel each side (observables.WindowedInterface); 0: b at the data times
+    window = toml.number(head, "interface_window", "[campaign]", 0.0, MAX_WINDOW_CELLS,
+                         required=False, default=0.0)
 
     params = toml.table(doc, "parameters", "the campaign file")
     if not params:
@@ -189,7 +196,8 @@ def load_campaign(path) -> Campaign:
 
     campaign = Campaign(path=str(path), dataset=dataset, rheology=rheology, scheme=scheme,
                         nz=nz, courant=courant, free=tuple(free), fixed=fixed, steps=steps,
-                        tolerance=tolerance, stepping=stepping, starts=starts, seed=seed)
+                        tolerance=tolerance, stepping=stepping, starts=starts, seed=seed,
+                        interface_window=float(window))
     _check_friction(toml, campaign)
     _check_plans(toml, campaign)
     return campaign

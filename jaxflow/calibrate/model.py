@@ -37,7 +37,7 @@ from jaxflow import timegrid
 from jaxflow._numerics import x64_methods
 from jaxflow._pytree import along
 from jaxflow.calibrate.campaign import MU2_GAP_DEG
-from jaxflow.observables import threshold_height
+from jaxflow.observables import WindowedInterface, threshold_height
 from jaxflow.profiles import BagnoldProfile, ExponentialProfile, LinearProfile
 from jaxflow.rheology import RHEOLOGIES
 from jaxflow.scene import Scene
@@ -46,6 +46,7 @@ from jaxflow.simulate import simulate
 from jaxflow.sources import OPTIONAL_TERMS, Friction
 from jaxflow.timegrid import MAX_TIME
 
+WINDOW_POINTS = 97  # nodes per window of b (interface_window): 0.1% of the derivative at nz 100-200
 DEFAULTS = {"h": 0.02, "b0": 0.005, "initial_profile": "linear", "alpha1": 70.0, "alpha2": 0.1,
             "beta": 130.0, "alpha3": 545.0, "g": 9.81, "delta_deg": 26.0,
             **{p.name: p.default for cls in RHEOLOGIES.values() for p in cls.parameters},
@@ -192,10 +193,14 @@ class Misfit:
         # needs the most steps fixes only their largest number. b is recorded once per block,
         # where the mu(I) interface curvature needs it
         every = timegrid.BLOCK_STEPS
+        window = ()
+        if c.interface_window > 0.0 and sample_times:  # b averaged over a few cells of travel
+            window = (WindowedInterface(tuple(sample_times), "sample_b", points=WINDOW_POINTS,
+                                        half_width=self._window_widths(interface, sample_times)),)
         plan = timegrid.plan(planning, nz=c.nz, t_end=t_end, snapshots=tuple(snap_times),
-                             samples=tuple(sample_times), courant=c.courant,
+                             samples=() if window else tuple(sample_times), courant=c.courant,
                              record_every=every, stepping=c.stepping,
-                             adaptive=self.adaptive, track_lowest=False)
+                             adaptive=self.adaptive, track_lowest=False, observe=window)
         plan = dataclasses.replace(plan, adjoint=self.adjoint)
         if not self.economical:  # the same steps, continued to the stopping bound, all recorded
             bound = timegrid.stopping_bound(planning)
@@ -209,6 +214,25 @@ class Misfit:
         samples = {t: k for k, t in enumerate(sample_times)}
         return {"theta": theta, "plan": plan, "interface": interface, "velocity": velocity,
                 "stops": stops, "snap_index": index, "sample_index": samples}
+
+    def _window_widths(self, interface, times):
+        """Half-widths [s] of the windows of b at ``times``: ``interface_window`` cells of
+        interface travel at the data's own speed there (the slope of a least-squares line through
+        the nearest five points of its curve), at most a quarter of the curve's time span."""
+        dz = float(self.inputs["h"]) / self.campaign.nz
+        widths = {}
+        for o in interface:
+            if o.threshold:
+                continue
+            t, b = np.asarray(o.t, float), np.asarray(o.b, float)
+            cap = 0.25 * (t.max() - t.min()) if t.size > 1 else float(t.max())
+            for tk in t:
+                near = np.argsort(np.abs(t - tk), kind="stable")[:5]
+                speed = abs(np.polyfit(t[near], b[near], 1)[0]) if near.size > 1 else 0.0
+                w = cap if speed * cap <= self.campaign.interface_window * dz else (
+                    self.campaign.interface_window * dz / speed)
+                widths[float(tk)] = min(widths.get(float(tk), np.inf), max(w, 1e-9))
+        return tuple(widths[float(t)] for t in times)
 
     # -- the model ------------------------------------------------------------------------------
     def _residuals_of_group(self, g, values):
