@@ -64,7 +64,7 @@ def source_terms(names):
 class Misfit:
     """Residuals and misfit of a :class:`~jaxflow.calibrate.campaign.Campaign`."""
 
-    def __init__(self, campaign, economical=True, adjoint="forward"):
+    def __init__(self, campaign, economical=True, adjoint="forward", adaptive=None):
         self.campaign = campaign
         self.economical = economical
         self.adjoint = adjoint
@@ -76,12 +76,15 @@ class Misfit:
         self.terms = source_terms(mentioned)
         # The time step follows the parameters (an adaptive plan) where C0 of eq. (32) does not
         # depend on the interface's depth. Where it does (mu(I), side walls), the projection
-        # takes C0 at the interface of the previous block of steps, and with a step that moves
-        # with the parameters an observation time passes from one block to the next, a small
-        # jump of the misfit (seen as a first-order Taylor remainder): those campaigns keep a
-        # fixed grid, planned at the corner of the box.
-        self.adaptive = campaign.rheology == "constant" and not any(
-            t.depth_dependent for t in self.terms)
+        # takes C0 at the interface of the previous block of steps, so b(t) jumps at every block
+        # edge, and it interpolates b linearly between the two steps around an observation time;
+        # with steps that move with the parameters both give the misfit kinks, one each time an
+        # observation time passes a step (measured in benchmarks/mui_adaptive.py, docs/
+        # mui_adaptive.md: a first-order Taylor remainder of the test misfit): those campaigns
+        # keep a fixed grid, planned at the corner of the box. ``adaptive`` overrides the rule
+        # (True or False), to measure it.
+        self.adaptive = (campaign.rheology == "constant" and not any(
+            t.depth_dependent for t in self.terms)) if adaptive is None else bool(adaptive)
         self.groups = [self._group(theta) for theta in campaign.dataset.slopes]
 
     # -- parameters ---------------------------------------------------------------------------
