@@ -135,7 +135,8 @@ def block_edge(m, p0):
     edge = int(np.where(steps[1:] == 2 * K + 1)[0][0])  # the rise into the first step of block 2
     others = np.delete(rise, edge)
     return {"theta_deg": g["theta"], "block": K, "steps": steps.tolist(), "b_m": b.tolist(),
-            "rise_at_edge_m": float(rise[edge]), "median_rise_elsewhere_m": float(np.median(others))}
+            "rise_at_edge_m": float(rise[edge]),
+            "median_rise_elsewhere_m": float(np.median(others))}
 
 
 def main():
