@@ -16,7 +16,9 @@ parameters it evaluates, so its cost follows them (an adaptive plan); mu(I) and 
 keep the corner's fixed grid. A slope is simulated only as far as its last observation, or until
 the layer has stopped when a stopping time is observed; b is reconstructed only at the observation
 times, from the profiles of the two steps around each (``Solution.sample_b``, equal to
-interpolating b recorded at every step), and the steps after the stop are skipped
+interpolating b recorded at every step; with the campaign's ``interface_window`` > 0, b averaged
+over a Hann window of that many cells of interface travel each side,
+:class:`~jaxflow.observables.WindowedInterface`), and the steps after the stop are skipped
 (``economical=False`` runs every slope to its stopping bound, records b at every step and skips
 nothing, to measure what this saves: ``benchmarks/run_length.py``). The slopes run with
 ``adjoint="forward"`` (:class:`~jaxflow.timegrid.Plan`): a loop that ends at the stop, which every
