@@ -122,7 +122,7 @@ def windowed_b_derivative_error(nz, cells=3.0, points=97):
 def test_a_window_of_a_few_cells_removes_the_interface_wiggle_from_the_derivative():
     # The plain b(0.3 s) derivative wiggles each time the interface crosses a cell: measured
     # 6.3% and 6.8% rms at nz = 50 and 100, at every nz alike (docs/derivatives.md). Averaged
-    # over +-3 cells of travel (97 nodes) it is measured 0.25% and 0.11%. Bounds: the 1%
+    # over +-3 cells of travel (97 nodes) it is measured 0.19% and 0.11%. Bounds: the 1%
     # for the windowed derivative; 3% for the plain one, so that the test fails if the wiggle the
     # window removes is no longer there to remove (the test would then prove nothing). The
     # window's bias (0.13 half_width^2 b'') is measured 0.06 and 0.04 cell: bound 0.2 cell.
