@@ -619,20 +619,7 @@ def compilation_cache():
         return None  # an unusable cache folder only costs compilation time
     jax.config.update("jax_compilation_cache_dir", folder)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
-    locked_cache()
     return folder
-
-
-CACHE_MAX_BYTES = 4 * 2**30  # the compilation cache's size, least recently used programs evicted
-
-
-def locked_cache():
-    """Give JAX's persistent compilation cache a size limit, so that it locks its files: without
-    one it writes them unlocked, and a second jaxflow process reading a program while the first is
-    still writing it aborts (seen with two test processes sharing a cache)."""
-    import jax
-
-    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
 
 
 def main(argv=None):

@@ -12,8 +12,6 @@ import jax
 import numpy as np
 import pytest
 
-from jaxflow.cli import CACHE_MAX_BYTES
-
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
@@ -22,10 +20,6 @@ def pytest_configure(config):
     cache = str(config.cache.mkdir("jax-compilation-cache"))
     os.environ["JAX_COMPILATION_CACHE_DIR"] = cache  # for the subprocesses too
     jax.config.update("jax_compilation_cache_dir", cache)
-    # the workers and their subprocesses share the cache: with a size limit JAX locks its files
-    # (an unlocked read of a program still being written by another process aborted a worker)
-    os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(CACHE_MAX_BYTES)
-    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
 
 
 @pytest.fixture
