@@ -517,9 +517,9 @@ def test_kill_ctrl_c_in_calibrate_keeps_the_checkpoint(tiny, monkeypatch):
 
 
 def test_kill_a_real_sigint_exits_130_with_one_line(tiny, record_property):
-    # Once in CI (a cold compilation cache, two workers) the SIGINT sent after step 2 was lost:
-    # the run went on to step 4 and exited 0, with no KeyboardInterrupt anywhere in jaxflow's
-    # code (every handler there re-raises), so it was swallowed inside JAX's compiled code. A
+    # In CI (a cold compilation cache, two workers, JAX's cache lock switched on by a size limit)
+    # the SIGINT sent after step 2 was lost: the run went on to step 4 and exited 0, and every
+    # KeyboardInterrupt handler in jaxflow re-raises, so it was swallowed outside jaxflow. A
     # user would press Ctrl-C again: the test sends SIGINT again whenever a further step line
     # shows the previous one was lost (at most three in all, recorded), and asserts what the
     # command does with the one it receives.
