@@ -200,7 +200,7 @@ class Misfit:
         every = timegrid.BLOCK_STEPS
         window = ()
         if c.interface_window > 0.0 and sample_times:  # b averaged over a few cells of travel
-            window = (WindowedInterface(tuple(sample_times), "sample_b", points=WINDOW_POINTS,
+            window = (WindowedInterface(tuple(sample_times), "windowed_b", points=WINDOW_POINTS,
                                         half_width=self._window_widths(interface, sample_times)),)
         plan = timegrid.plan(planning, nz=c.nz, t_end=t_end, snapshots=tuple(snap_times),
                              samples=() if window else tuple(sample_times), courant=c.courant,
@@ -253,7 +253,8 @@ class Misfit:
                 model = jnp.stack([threshold_height(sol.U[k], h, o.threshold) for k in rows])
             else:
                 rows = [g["sample_index"][float(t)] for t in o.t]
-                model = sol.sample_b[jnp.asarray(rows)]
+                b = sol.observed["windowed_b"] if "windowed_b" in sol.observed else sol.sample_b
+                model = b[jnp.asarray(rows)]
             out.append((model - o.b) / o.sigma)
         for o in g["velocity"]:
             U = sol.U[g["snap_index"][o.time]]
