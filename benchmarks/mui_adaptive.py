@@ -3,9 +3,8 @@
     python benchmarks/mui_adaptive.py          # writes docs/mui_adaptive.md and .json
 
 The misfit of the mu(I) test campaign of tests/test_calibration.py (the synthetic mu(I) twin data,
-nz = 20, delta and mu2 free), on the fixed grid planned at the box corner (what mu(I) campaigns
-use) and on an adaptive plan (``Misfit(..., adaptive=True)``, what constant-viscosity campaigns
-use), at the test's start p0:
+nz = 20, delta and mu2 free), on the fixed grid planned at the box corner (``Misfit(...,
+adaptive=False)``) and on an adaptive plan (what every campaign uses), at the test's start p0:
 
 1. the gradient against central differences (relative step 1e-8, as in the test) and the Taylor
    remainder |f(p0 + h v) - f(p0) - h g.v| over the test's h = 1e-2 ... 1e-4 and below, with the
@@ -14,8 +13,8 @@ use), at the test's start p0:
    misfit has them all alike; a kink shows as one large one), and what is left after a quartic fit,
    split by residual (slope, kind) to say which observations make it;
 3. b at every step of the 24 deg slope around the first block edge (step 128 = 2 blocks of 64):
-   the rise per step, which jumps at the edge where C0 of eq. (32) is updated from the interface
-   of the previous block.
+   the rise per step, which jumped at the edge while C0 of eq. (32) was taken at the interface of
+   the previous block (each observation's C0 is now at its own interface).
 
 No timing: the numbers are properties of the discrete misfit, identical on every machine up to
 round-off. Run time about 5 minutes (compilation of the forward-mode misfit, twice).

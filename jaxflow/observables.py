@@ -287,7 +287,12 @@ class AtTimes:
 
     The driver finds, at run time, the two steps around each time, hands the observation their
     profiles as a :class:`Block` (``of_block``), keeps what it returns, and interpolates it
-    linearly in time between the two steps. At t = 0 it hands the initial state (b = b0 exact).
+    linearly in time between the two steps. Where C0 of eq. (32) depends on the interface (mu(I),
+    side walls) it hands instead the profile interpolated linearly to the time, with C0 at that
+    profile's own interface: b interpolated between steps would give a misfit on an adaptive time
+    grid a kink each time an observation time passes a step (``docs/mui_adaptive.md``); within the
+    first step it still interpolates between the initial state and step 1. At t = 0 it hands the
+    initial state (b = b0 exact).
     Where a run skips its blocks after the stop it hands a layer at rest (U = 0, b = h). The
     result, shape (len(times), ...), fills the ``Solution`` field ``field``, or
     ``Solution.observed[field]`` for a field the Solution does not have. Adding an observable is

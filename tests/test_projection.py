@@ -103,13 +103,12 @@ def test_snapshots_interpolate_linearly_between_steps():
 
 
 @pytest.mark.parametrize("record_every", [1, 64])
-@pytest.mark.parametrize("rheology", [jf.ConstantViscosity(5e-5), jf.MuI()], ids=["nu", "mu-i"])
-def test_snapshot_b_is_b_of_every_step_interpolated(rheology, record_every):
-    # snapshot_b is built from the profiles of the two steps around each time and the C0 of the
-    # block they lie in, so it must equal interpolating b recorded at every step whatever the
-    # record cadence: to round-off (1e-15 m, a millionth of a micrometre). The times cover several
+def test_snapshot_b_is_b_of_every_step_interpolated(record_every):
+    # Constant nu (C0 = S / nu): snapshot_b is built from the profiles of the two steps around
+    # each time, so it must equal interpolating b recorded at every step whatever the record
+    # cadence: to round-off (1e-15 m, a millionth of a micrometre). The times cover several
     # snapshots in one block, the first and the last step, and times after the stop (b = h there).
-    scene = jf.Scene.from_degrees(22.0, 26.0, rheology=rheology)
+    scene = jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(5e-5))
     every_step = jf.simulate(scene, nz=60, record_every=1, t_end=1.6)
     dt = every_step.plan.dt
     times = (0.0, 0.3 * dt, 5 * dt, 5.5 * dt, 6 * dt, 63.2 * dt, 0.41, 0.410001,
@@ -118,6 +117,41 @@ def test_snapshot_b_is_b_of_every_step_interpolated(rheology, record_every):
     expected = np.interp(times, np.asarray(every_step.t), np.asarray(every_step.b))
     np.testing.assert_allclose(np.asarray(sol.snapshot_b), expected, rtol=0, atol=1e-15)
     assert float(sol.snapshot_b[-1]) == pytest.approx(float(scene.h))
+
+
+@pytest.mark.parametrize("record_every", [1, 64])
+def test_mu_i_snapshot_b_is_b_of_the_interpolated_profile_at_its_own_interface(record_every):
+    # mu(I): C0 = S / nu0(h - b) depends on b itself, so b at a time is the fixed point
+    # b = interface_position(U(t), h, C0(b)) of the profile U(t) interpolated linearly between the
+    # two steps around it (the snapshot U); at a step it is the b recorded there, and within the
+    # first step b goes linearly from the exact b0 to b at step 1. Solved here by 60
+    # substitutions. Tolerance 1e-9 m (3e-6 cell at nz = 60): the driver's three substitutions
+    # leave q^3 of its first guess's error, q = (Z - b) / (4 (h - b)) ~ 0.01, and the guess is
+    # within a block's travel (~1e-4 m).
+    from jaxflow.observables import interface_position, resolved_curvature
+
+    scene = jf.Scene.from_degrees(22.0, 26.0, rheology=jf.MuI())
+    every_step = jf.simulate(scene, nz=60, record_every=1, t_end=1.6)
+    dt, h = every_step.plan.dt, float(scene.h)
+    dz = h / 60
+    recorded = (0.0, 0.3 * dt, 5 * dt, 6 * dt, 64 * dt, float(every_step.t_stop) + 30 * dt,
+                every_step.plan.t_end)
+    between = (5.5 * dt, 63.2 * dt, 0.41, 0.410001)
+    sol = jf.simulate(scene, nz=60, record_every=record_every, t_end=1.6,
+                      snapshots=recorded + between)
+    b = np.asarray(sol.snapshot_b)
+    expected = np.interp(recorded, np.asarray(every_step.t), np.asarray(every_step.b))
+    np.testing.assert_allclose(b[:len(recorded)], expected, rtol=0, atol=1e-9)
+    assert b[len(recorded) - 1] == pytest.approx(h)
+    shear0 = float(scene.profile.interface_shear(scene.b0, scene.h))
+    for t, U, got in zip(between, np.asarray(sol.U)[len(recorded):], b[len(recorded):],
+                         strict=True):
+        x = float(np.interp(t, np.asarray(every_step.t), np.asarray(every_step.b)))
+        for _ in range(60):
+            C0 = scene.rheology.interface_curvature(scene, max(h - x, dz),
+                                                    scene.source_at(t, x))
+            x = float(interface_position(jnp.asarray(U), h, resolved_curvature(C0, shear0, dz)))
+        assert got == pytest.approx(x, abs=1e-9)
 
 
 @pytest.mark.parametrize("adjoint", ["reverse", "forward"])

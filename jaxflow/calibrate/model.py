@@ -10,14 +10,14 @@ so that every x gives a valid point and the points with mu2 <= delta are never v
 partner narrows the box once (:meth:`Misfit.limits`). A box that already excludes them is mapped
 as before, bit for bit. Each slope has its own static plan (a static argument of the jitted
 solver), built once per campaign at the corner of the parameter box that needs the most steps (each
-parameter at its ``worst`` bound: nu and mu2 high, delta low, ...). For constant viscosity it
-fixes only the largest number of steps, and each evaluation takes the CFL step (30) of the
-parameters it evaluates, so its cost follows them (an adaptive plan); mu(I) and side-wall campaigns
-keep the corner's fixed grid. A slope is simulated only as far as its last observation, or until
-the layer has stopped when a stopping time is observed; b is reconstructed only at the observation
-times, from the profiles of the two steps around each (``Solution.sample_b``, equal to
-interpolating b recorded at every step; with the campaign's ``interface_window`` > 0, b averaged
-over a Hann window of that many cells of interface travel each side,
+parameter at its ``worst`` bound: nu and mu2 high, delta low, ...). It fixes only the largest
+number of steps, and each evaluation takes the CFL step (30) of the parameters it evaluates, so its
+cost follows them (an adaptive plan), for every rheology and source. A slope is simulated only as
+far as its last observation, or until the layer has stopped when a stopping time is observed; b
+is reconstructed only at the observation times, from the profiles of the two steps around each
+(``Solution.sample_b``: b interpolated between the two steps, or, where C0 depends on the
+interface, b of the profile interpolated to the time; with the campaign's ``interface_window``
+> 0, b averaged over a Hann window of that many cells of interface travel each side,
 :class:`~jaxflow.observables.WindowedInterface`), and the steps after the stop are skipped
 (``economical=False`` runs every slope to its stopping bound, records b at every step and skips
 nothing, to measure what this saves: ``benchmarks/run_length.py``). The slopes run with
@@ -77,17 +77,14 @@ class Misfit:
         self.low, self.high, self.coupled = self.limits()
         mentioned = {*self.names, *campaign.fixed, *campaign.dataset.scene}
         self.terms = source_terms(mentioned)
-        # The time step follows the parameters (an adaptive plan) where C0 of eq. (32) does not
-        # depend on the interface's depth. Where it does (mu(I), side walls), the projection
-        # takes C0 at the interface of the previous block of steps, so b(t) jumps at every block
-        # edge, and it interpolates b linearly between the two steps around an observation time;
-        # with steps that move with the parameters both give the misfit kinks, one each time an
-        # observation time passes a step (measured in benchmarks/mui_adaptive.py, docs/
-        # mui_adaptive.md: a first-order Taylor remainder of the test misfit): those campaigns
-        # keep a fixed grid, planned at the corner of the box. ``adaptive`` overrides the rule
-        # (True or False), to measure it.
-        self.adaptive = (campaign.rheology == "constant" and not any(
-            t.depth_dependent for t in self.terms)) if adaptive is None else bool(adaptive)
+        # The time step follows the parameters evaluated (an adaptive plan), for every rheology
+        # and source. Where C0 of eq. (32) depends on the interface (mu(I), side walls) that
+        # needs each observation's C0 at its own interface and b of the profile interpolated to
+        # the observation time (jaxflow.schemes.projection); without them the misfit had a kink
+        # each time an observation time passed a step (benchmarks/mui_adaptive.py,
+        # docs/mui_adaptive.md). ``adaptive = False`` plans a fixed grid at the box corner
+        # instead, to measure it.
+        self.adaptive = True if adaptive is None else bool(adaptive)
         self.groups = [self._group(theta) for theta in campaign.dataset.slopes]
 
     # -- parameters ---------------------------------------------------------------------------

@@ -45,8 +45,11 @@ The interface is reconstructed from U on the parabola of eq. (32), C0 = S/nu wit
 interface (continuous form by default, :func:`jaxflow.observables.interface_position`, with C0
 capped where the parabola is thinner than half a cell,
 :func:`jaxflow.observables.resolved_curvature`); b = 0 where S <= 0 at the bed. For a
-depth-dependent C0 (mu(I), side walls), C0 is taken at the interface recorded at the end of the
-previous block of steps.
+depth-dependent C0 (mu(I), side walls), each observed profile's C0 is taken at its own interface,
+the fixed point of C0 -> C0(b(C0)) by OWN_INTERFACE_ITERATIONS substitutions from the interface at
+the end of the previous block of steps, and an observation at a time between two steps is that of
+the profile interpolated to it (:class:`jaxflow.observables.AtTimes`), formed in the block that
+holds the second step or, stored, at the end.
 
 The driver: the steps are grouped in blocks of ``plan.block`` steps, a ``lax.scan`` over blocks of
 a ``lax.scan`` over steps. A block where an observable is needed within it (b recorded inside the
@@ -105,6 +108,11 @@ from jaxflow.timegrid import (
 
 STEPPINGS = ("explicit", "implicit")
 STOP_SAMPLES = 4  # moving profiles whose max U extrapolates to the stop (dense_crossing)
+# substitutions C0 <- curvature(b(C0)) of a depth-dependent C0 (mu(I), side walls); each shrinks
+# C0's error by about (Z - b) / (4 (h - b)), the interface's distance to its cell over four layer
+# depths (mu(I): C0 ~ 1/sqrt(h - b), b = Z - sqrt(2 U / C0)), so three leave round-off where the
+# layer is more than a few cells thick
+OWN_INTERFACE_ITERATIONS = 3
 
 
 def refusal(scene):
@@ -428,9 +436,25 @@ def _run(scene, plan):
         flowing = C0 > 0.0
         return jnp.where(flowing, interface(U, scene.h, jnp.where(flowing, C0, 1.0)), 0.0)
 
-    def observe(state, V, i, positions, holds):
+    # C0 depends on the interface itself where S or the viscosity at the interface does (mu(I),
+    # side walls): an observation's C0 is then the fixed point C0 = curvature(locate(U, C0)),
+    # reached from the previous block's interface by OWN_INTERFACE_ITERATIONS substitutions;
+    # without them a row's C0 would be that of the previous block's end, and b would jump at every
+    # block edge (docs/mui_adaptive.md). So are the b records within a block; a record once per
+    # block (record_every = block, the calibration's) only seeds the next block's first guess and
+    # keeps the previous record's C0 (off by about a tenth of its travel over a block, as before):
+    # settling it in every block tripled the forward-mode Jacobian of a mu(I) campaign
+    settles = not (scene.rheology.uniform and not scene.source.depth_dependent)
+
+    def settle(U, C0, times):
+        """C0 of each row of U (at ``times``) at its own interface, from the first guess C0."""
+        for _ in range(OWN_INTERFACE_ITERATIONS if settles else 0):
+            C0 = curvature(locate(U, C0), times)
+        return C0
+
+    def observe(state, V, i, positions, holds, U_start):
         """The block's stop, b records and observations, from its K profiles V before the
-        projection (the profile after step k is max(V[k], 0))."""
+        projection (the profile after step k is max(V[k], 0)) and the profile it started from."""
         m_last, t_stop, b_prev = state
         dt = aux.dt
         m1 = jnp.max(jax.lax.stop_gradient(V), axis=1)  # to find the stop
@@ -448,24 +472,48 @@ def _run(scene, plan):
         t_stop = jnp.where(at_rest, jnp.where(jnp.any(stops), crossing, t_stop), jnp.inf)
         U = jnp.maximum(V, 0.0)
         times = (i * K + jnp.arange(1, K + 1, dtype=dtype)) * dt
-        C0 = curvature(b_prev, times)
-        b_all = None
+        guess = curvature(b_prev, times)  # C0 at the previous block's interface (settle refines)
+        b_all = own = None
         if plan.track_lowest:  # b at every step: the lowest interface whatever the cadence
-            b_out = b_all = locate(U, C0)
+            own = settle(U, guess, times)
+            b_out = b_all = locate(U, own)
         else:
             rec = slice(every - 1, None, every)
-            b_out = locate(U[rec], C0[rec])
+            C0 = guess[rec] if every == K else settle(U[rec], guess[rec], times[rec])
+            b_out = locate(U[rec], C0)
 
-        def formed(U, C0):  # the observations formed in the block, at their positions in it
-            block = Block(U=U, C0=C0, b=b_all, locate=locate)
-            return tuple(r.of_block(block)[pos] for r, pos, keep
-                         in zip(obs, positions, stored, strict=True) if not keep)
-        inside = formed(U, C0) if b_all is not None else jax.lax.cond(
-            holds, formed, lambda U, C0: tuple(f for f, keep in zip(fills(b_out[-1]), stored,
-                                                                     strict=True) if not keep),
-            U, C0)
+        def formed(U):  # the observations formed in the block, at their positions in it
+            out, C0 = [], own
+            for r, pos, keep, times_r, (_, lo) in zip(obs, positions, stored, obs_times, needs,
+                                                      strict=True):
+                if keep:
+                    continue
+                if settles:  # from the profile interpolated to each time (the block holds lo + 1)
+                    n = lo.shape[0]
+                    hi = pos[n:]
+                    UU = jnp.concatenate([U_start[None], U])
+                    # (in the first step, the observation of step 1: the end blends it with the
+                    # initial state's)
+                    w = jnp.where(lo == 0, 1.0, jnp.clip(times_r / dt - lo, 0.0, 1.0))[:, None]
+                    Ut = (1.0 - w) * UU[hi] + w * UU[hi + 1]
+                    v = r.of_block(Block(U=Ut, C0=settle(Ut, curvature(b_prev, times_r),
+                                                         times_r), b=None, locate=locate))
+                    out.append(jnp.concatenate([v, v]))  # the first half is not kept
+                    continue
+                if pos.shape[0] < K:  # its own rows (an observation is formed row by row)
+                    out.append(r.of_block(Block(
+                        U=U[pos], C0=settle(U[pos], guess[pos], times[pos]),
+                        b=None if b_all is None else b_all[pos], locate=locate)))
+                    continue
+                C0 = settle(U, guess, times) if C0 is None else C0
+                out.append(r.of_block(Block(U=U, C0=C0, b=b_all, locate=locate))[pos])
+            return tuple(out)
+        inside = formed(U) if b_all is not None else jax.lax.cond(
+            holds, formed, lambda U: tuple(f for f, keep in zip(fills(b_out[-1]), stored,
+                                                                 strict=True) if not keep), U)
         inside = iter(inside)
-        values = tuple((U[pos], C0[pos]) if keep else next(inside)
+        # a stored observation keeps its rows and their first-guess C0, settled at the end
+        values = tuple((U[pos], guess[pos]) if keep else next(inside)
                        for pos, keep in zip(positions, stored, strict=True))
         return (jnp.maximum(tops[-STOP_SAMPLES:], 0.0), t_stop, b_out[-1]), (b_out, values)
 
@@ -473,15 +521,14 @@ def _run(scene, plan):
         """:func:`observe` for a block without a stop or an observation inside it: b at its end
         (``tops``: max U of its last STOP_SAMPLES profiles)."""
         _, t_stop, b_prev = state
-        C0 = curvature(b_prev, (((i + 1) * K) * aux.dt)[None])
-        b = locate(U_end[None], C0)
+        b = locate(U_end[None], curvature(b_prev, (((i + 1) * K) * aux.dt)[None]))
         moving = jnp.max(U_end) > 0.0
         return (tops, jnp.where(moving, jnp.inf, t_stop), b[-1]), (b, fills(b[-1]))
 
     def full_block(core, positions, holds):
         U, state, i = core
         U_end, V = steps((U,), i, scene, aux)
-        state, out = observe(state, V, i, positions, holds)
+        state, out = observe(state, V, i, positions, holds, U)
         return (U_end, state, i + 1), out
 
     def quiet_block(core, ends):
@@ -530,9 +577,12 @@ def _run(scene, plan):
         core, bufs = carry
         i = core[2]
         positions, inside = [], []
-        for need, _ in needs:
+        for (need, lo), keep in zip(needs, stored, strict=True):
             pos = need - 1 - (i * K).astype(jnp.int32)
-            inside.append((need >= 1) & (pos >= 0) & (pos < K))
+            here = (need >= 1) & (pos >= 0) & (pos < K)
+            if settles and not keep:  # formed from both steps, in the block holding the second
+                here = here & (jnp.arange(need.shape[0]) >= lo.shape[0])
+            inside.append(here)
             positions.append(jnp.clip(pos, 0, K - 1))
         holds = jnp.any(jnp.concatenate([jnp.zeros(1, bool), *inside]))
         if skipping:
@@ -571,12 +621,28 @@ def _run(scene, plan):
                     locate=None)  # the initial interface is exact
     observed = {}
     for r, times, (need, lo), keep, buf in zip(obs, obs_times, needs, stored, bufs, strict=True):
+        n = lo.shape[0]
+        w = jnp.clip(times / dt - lo, 0.0, 1.0)
+        if settles:  # the observation of the profile interpolated to its time
+            if keep:
+                U, C0 = buf
+                w_in = jnp.where(lo == 0, 1.0, w)[:, None]  # as in the blocks
+                U = (1.0 - w_in) * U[:n] + w_in * U[n:]
+                C0 = C0[n:]  # the first guess of the block that holds the step after
+                v = r.of_block(Block(U=U, C0=settle(U, C0, times), b=None, locate=locate))
+            else:
+                v = buf[n:]
+            # in the first step, towards the initial state (b0 exact)
+            w = w.reshape((-1,) + (1,) * (v.ndim - 1))
+            first = jnp.reshape(lo == 0, w.shape)
+            v0 = jnp.broadcast_to(r.of_block(initial), v.shape)
+            observed[r.field] = r.combine(jnp.where(first, (1.0 - w) * v0 + w * v, v))
+            continue
         if keep:
             U, C0 = buf
             buf = r.of_block(Block(U=U, C0=C0, b=None, locate=locate))
         v = masked(need == 0, jnp.broadcast_to(r.of_block(initial), buf.shape), buf)
-        w = jnp.clip(times / dt - lo, 0.0, 1.0).reshape((-1,) + (1,) * (v.ndim - 1))
-        n = lo.shape[0]
+        w = w.reshape((-1,) + (1,) * (v.ndim - 1))
         observed[r.field] = r.combine((1.0 - w) * v[:n] + w * v[n:])
     return Solution.build(
         plan, t=t, b=b, t_stop=state[1], Z=aux.Z, U=None, lowest=(t_c, b_min),
