@@ -14,8 +14,9 @@
    parameters (which must agree).
 4. The time grid that follows the parameters: the quick-start campaign with the viscosity bounds
    [1e-5, 1e-4] m^2/s (its own) and [1e-6, 1e-3] (a box whose corner needs ten times more
-   steps), same data and start: the misfit's cost per evaluation, whole calibrations in fresh
-   processes, and the fitted values.
+   steps), and the mu(I) twin with its own box and delta in [24.5, 27.5], mu2 in [27.8, 35] deg
+   (up to six times more steps at the corner), same data and start: the misfit's cost per
+   evaluation, whole calibrations in fresh processes, and the fitted values.
 """
 
 from __future__ import annotations
@@ -104,36 +105,46 @@ def calibrations(name):
     return out
 
 
-WIDE_BOUNDS = ((1e-5, 1e-4), (1e-6, 1e-3))  # m^2/s: the quick start's, and a box 100x wider
+# Two boxes per campaign, same data and start: its own, and one whose corner needs far more steps
+BOXES = {
+    "quickstart.toml": (
+        ("nu in [1e-05, 0.0001]", ()),
+        ("nu in [1e-06, 0.001]", (("bounds = [1e-5, 1e-4]", "bounds = [1e-6, 1e-3]"),))),
+    "twin_mu_i.toml": (
+        ("delta in [25.5, 27.5], mu2 in [27.8, 31]", ()),
+        ("delta in [24.5, 27.5], mu2 in [27.8, 35]", (("bounds = [25.5, 27.5]",
+                                                        "bounds = [24.5, 27.5]"),
+                                                       ("bounds = [27.8, 31.0]",
+                                                        "bounds = [27.8, 35.0]")))),
+}
 
 
-def with_nu_bounds(bounds, folder):
-    """The quick-start campaign with other nu bounds, written into ``folder``."""
-    text = (ROOT / "calibration" / "quickstart.toml").read_text()
-    text = text.replace('"../data/synthetic/constant_nu"',
-                        json.dumps(str(ROOT / "data" / "synthetic" / "constant_nu")))
-    text = text.replace("bounds = [1e-5, 1e-4]", f"bounds = [{bounds[0]:g}, {bounds[1]:g}]")
-    path = pathlib.Path(folder) / f"quickstart_nu_{bounds[0]:g}_{bounds[1]:g}.toml"
+def with_bounds(name, k, edits, folder):
+    """Campaign ``name`` with its bounds edited, written into ``folder``."""
+    text = (ROOT / "calibration" / name).read_text()
+    text = text.replace('"../data/', json.dumps(str(ROOT / "data"))[:-1] + "/")
+    for old, new in edits:
+        assert old in text, old
+        text = text.replace(old, new)
+    path = pathlib.Path(folder) / f"box{k}_{name}"
     path.write_text(text)
     return path
 
 
-def time_grid():
+def time_grid(name):
     out = {}
     with tempfile.TemporaryDirectory() as folder:
-        paths = [with_nu_bounds(b, folder) for b in WIDE_BOUNDS]
+        paths = [with_bounds(name, k, edits, folder) for k, (_, edits) in enumerate(BOXES[name])]
         fns = {}
-        for bounds, path in zip(WIDE_BOUNDS, paths, strict=True):
+        for (key, _), path in zip(BOXES[name], paths, strict=True):
             m = Misfit(load_campaign(path))
             x = m.to_unconstrained(m.initial())
             value = jax.jit(m.value)
-            key = f"nu in [{bounds[0]:g}, {bounds[1]:g}]"
             out[key] = {"largest_steps_per_slope": [g["plan"].n_steps for g in m.groups],
                         "misfit_at_start": float(value(x))}
             fns[key] = lambda v=value, x=x: jax.block_until_ready(v(x))
         times = interleaved(fns, REPEATS)
-        for bounds, path in zip(WIDE_BOUNDS, paths, strict=True):
-            key = f"nu in [{bounds[0]:g}, {bounds[1]:g}]"
+        for (key, _), path in zip(BOXES[name], paths, strict=True):
             out[key]["misfit_ms"] = 1e3 * times[key]
             run = subprocess.run([sys.executable, "-c", CALIBRATE, str(path), "1"], check=True,
                                  capture_output=True, text=True)
@@ -157,8 +168,9 @@ def main():
         record[f"misfit {name}"] = misfits(name)
         log(f"run_length: calibrations of {name} ...")
         record[f"calibrate {name}"] = calibrations(name)
-    log("run_length: time grid that follows the parameters ...")
-    record["time grid"] = time_grid()
+    for name in BOXES:
+        log(f"run_length: time grid that follows the parameters, {name} ...")
+        record[f"time grid {name}"] = time_grid(name)
     docs = ROOT / "docs"
     (docs / "run_length.json").write_text(json.dumps(record, indent=1))
     (docs / "run_length.md").write_text(report(record))
@@ -224,22 +236,25 @@ def report(r):
               "economical programs (blocks that keep only their last profile, besides the full "
               "ones, and the skip after the stop) take longer to compile.",
               ""]
-    g = r["time grid"]
-    keys = [k for k in g if k.startswith("nu in")]
     lines += ["## A time grid that follows the parameters", "",
-              "The quick-start campaign with two viscosity boxes (same data, same start). The "
-              "plan at the corner of the box fixes only the largest number of steps; each "
-              "evaluation takes the CFL step (30) of the viscosity it evaluates.", "",
-              "| box | largest steps per slope | misfit at start | misfit [ms] | calibration "
-              "[s] | L-BFGS steps | fitted parameters |",
-              "| --- | --- | --- | --- | --- | --- | --- |"]
-    for key in keys:
-        e, c = g[key], g[key]["calibration"]
-        shown = ", ".join(f"{k} = {v:.6g}" for k, v in c["parameters"].items())
-        lines.append(f"| {key} | {e['largest_steps_per_slope']} | {e['misfit_at_start']:.10g} | "
-                     f"{e['misfit_ms']:.1f} | {c['wall_time_s']:.1f} | {c['steps']} | {shown} |")
-    lines += ["", f"Ratios (wide box / own box): misfit evaluation {g['misfit_time_ratio']:.2f}, "
-              f"whole calibration {g['wall_time_ratio']:.2f}.", ""]
+              "Each campaign with two boxes (same data, same start). The plan at the corner of "
+              "the box fixes only the largest number of steps; each evaluation takes the CFL "
+              "step (30) of the parameters it evaluates (constant nu and mu(I) alike).", ""]
+    for name in BOXES:
+        g = r[f"time grid {name}"]
+        lines += [f"`{name}`:", "",
+                  "| box | largest steps per slope | misfit at start | misfit [ms] | "
+                  "calibration [s] | L-BFGS steps | fitted parameters |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        for key, _ in BOXES[name]:
+            e, c = g[key], g[key]["calibration"]
+            shown = ", ".join(f"{k} = {v:.6g}" for k, v in c["parameters"].items())
+            lines.append(f"| {key} | {e['largest_steps_per_slope']} | "
+                         f"{e['misfit_at_start']:.10g} | {e['misfit_ms']:.1f} | "
+                         f"{c['wall_time_s']:.1f} | {c['steps']} | {shown} |")
+        lines += ["", f"Ratios (wide box / own box): misfit evaluation "
+                  f"{g['misfit_time_ratio']:.2f}, whole calibration {g['wall_time_ratio']:.2f}.",
+                  ""]
     return "\n".join(lines)
 
 
