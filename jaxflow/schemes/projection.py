@@ -447,10 +447,12 @@ def _run(scene, plan):
     settles = not (scene.rheology.uniform and not scene.source.depth_dependent)
 
     def settle(U, C0, times):
-        """C0 of each row of U (at ``times``) at its own interface, from the first guess C0."""
-        for _ in range(OWN_INTERFACE_ITERATIONS if settles else 0):
-            C0 = curvature(locate(U, C0), times)
-        return C0
+        """C0 of each row of U (at ``times``) at its own interface, from the first guess C0 (a
+        loop, not unrolled: the program stays about the size it has without it)."""
+        if not settles:
+            return C0
+        return jax.lax.fori_loop(0, OWN_INTERFACE_ITERATIONS,
+                                 lambda _, C0: curvature(locate(U, C0), times), C0)
 
     def observe(state, V, i, positions, holds, U_start):
         """The block's stop, b records and observations, from its K profiles V before the
