@@ -485,30 +485,26 @@ def _run(scene, plan):
             b_out = locate(U[rec], C0)
 
         def formed(U):  # the observations formed in the block, at their positions in it
-            out, C0 = [], own
+            out = []
+            UU = jnp.concatenate([U_start[None], U]) if settles else None  # steps iK .. iK + K
             for r, pos, keep, times_r, (_, lo) in zip(obs, positions, stored, obs_times, needs,
                                                       strict=True):
                 if keep:
                     continue
-                if settles:  # from the profile interpolated to each time (the block holds lo + 1)
-                    n = lo.shape[0]
-                    hi = pos[n:]
-                    UU = jnp.concatenate([U_start[None], U])
-                    # (in the first step, the observation of step 1: the end blends it with the
-                    # initial state's)
-                    w = jnp.where(lo == 0, 1.0, jnp.clip(times_r / dt - lo, 0.0, 1.0))[:, None]
-                    Ut = (1.0 - w) * UU[hi] + w * UU[hi + 1]
-                    v = r.of_block(Block(U=Ut, C0=settle(Ut, curvature(b_prev, times_r),
-                                                         times_r), b=None, locate=locate))
-                    out.append(jnp.concatenate([v, v]))  # the first half is not kept
+                if not settles:  # the observation of each step, interpolated at the end
+                    block = Block(U=U, C0=guess if own is None else own, b=b_all, locate=locate)
+                    out.append(r.of_block(block)[pos])
                     continue
-                if pos.shape[0] < K:  # its own rows (an observation is formed row by row)
-                    out.append(r.of_block(Block(
-                        U=U[pos], C0=settle(U[pos], guess[pos], times[pos]),
-                        b=None if b_all is None else b_all[pos], locate=locate)))
-                    continue
-                C0 = settle(U, guess, times) if C0 is None else C0
-                out.append(r.of_block(Block(U=U, C0=C0, b=b_all, locate=locate))[pos])
+                # that of the profile interpolated to each time (the block holds step lo + 1; in
+                # the first step, the observation of step 1: the end blends it with the initial
+                # state's)
+                n = lo.shape[0]
+                hi = pos[n:]
+                w = jnp.where(lo == 0, 1.0, jnp.clip(times_r / dt - lo, 0.0, 1.0))[:, None]
+                Ut = (1.0 - w) * UU[hi] + w * UU[hi + 1]
+                v = r.of_block(Block(U=Ut, C0=settle(Ut, curvature(b_prev, times_r), times_r),
+                                     b=None, locate=locate))
+                out.append(jnp.concatenate([v, v]))  # the first half is not kept
             return tuple(out)
         inside = formed(U) if b_all is not None else jax.lax.cond(
             holds, formed, lambda U: tuple(f for f, keep in zip(fills(b_out[-1]), stored,
