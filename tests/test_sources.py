@@ -187,15 +187,17 @@ def test_gradients_with_respect_to_source_parameters():
         sol = jf.simulate(scene_of(A, T, mu_w, W), plan=plan)
         return jnp.stack([sol.sample_b[0], sol.sample_b[1], sol.t_stop, sol.U[0, 20]])
 
+    # one forward-mode and one reverse-mode program for the four directions (four of each, one
+    # per direction, compiled ~40 s more of the largest programs of the suite)
     x0 = (0.05, 0.2, 0.2, 0.2)
+    jac = jax.jit(jax.jacfwd(scalars, argnums=(0, 1, 2, 3)))
+    fwd = jac(*x0)
+    rev = jax.jit(jax.jacrev(scalars, argnums=(0, 1, 2, 3)))(*x0)
     for argnum in range(4):
-        fwd = jax.jacfwd(scalars, argnums=argnum)(*x0)
-        rev = jax.jacrev(scalars, argnums=argnum)(*x0)
-        np.testing.assert_allclose(np.asarray(rev), np.asarray(fwd), rtol=1e-9)
-        assert_matches_central_differences(scalars, x0, argnum, fwd)
+        np.testing.assert_allclose(np.asarray(rev[argnum]), np.asarray(fwd[argnum]), rtol=1e-9)
+        assert_matches_central_differences(scalars, x0, argnum, fwd[argnum])
     # and across a window of each parameter (+-20%, where the stop and the sampled interface
     # move across steps and cells), against central differences
-    jac = jax.jit(jax.jacfwd(scalars, argnums=(0, 1, 2, 3)))
     for argnum in range(4):
         for factor in (0.8, 0.9, 1.1, 1.2):
             x = list(x0)
@@ -207,7 +209,7 @@ def test_gradients_with_respect_to_source_parameters():
                for k in range(4)]
     dscene = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *tangent)
     sol, dsol = solve_jvp(scene_of(*x0), dscene, plan)
-    rows = np.stack([np.asarray(jax.jacfwd(scalars, argnums=k)(*x0)) for k in range(4)])
+    rows = np.stack([np.asarray(f) for f in fwd])
     ours = np.stack([np.asarray(dsol.sample_b[:, 0]), np.asarray(dsol.sample_b[:, 1]),
                      np.asarray(dsol.t_stop), np.asarray(dsol.U[:, 0, 20])], axis=1)
     np.testing.assert_allclose(ours, rows, rtol=1e-9, atol=1e-12 * np.abs(rows).max())
