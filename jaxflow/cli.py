@@ -177,7 +177,12 @@ def build_parser():
     sa.add_argument("--json", metavar="PATH",
                     help="posterior record (default: results/<campaign name>_sample.json)")
     sa.add_argument("--plot", metavar="PATH", help="corner plot (default: next to --json)")
-    sa.add_argument("--chains", type=int, default=4, help="chains, run at once (4)")
+    sa.add_argument("--chains", type=int, default=4, help="chains (4)")
+    sa.add_argument("--chain-method", choices=("auto", "vectorized", "sequential"),
+                    default="auto",
+                    help="run the chains at once under vmap (vectorized) or one after another "
+                    "(sequential: no step the solver can skip is paid for); auto, the default: "
+                    "sequential on a single CPU device, else vectorized (docs/sampler_cost.md)")
     sa.add_argument("--draws", type=int, default=1000, help="draws per chain (1000)")
     sa.add_argument("--warmup", type=int, default=1000,
                     help="window-adaptation steps per chain (1000)")
@@ -473,7 +478,7 @@ def run_sample(args, log):
         fit = read_record(args.from_fit, campaign, option="--from")
     record = sample(campaign, chains=args.chains, draws=args.draws, warmup=args.warmup,
                     seed=args.seed, fit=fit, log=lambda msg: print(msg, file=sys.stderr),
-                    progress=log if wanted(args) else None)
+                    progress=log if wanted(args) else None, chain_method=args.chain_method)
     commit_all([(json_path, lambda tmp: _dump_json(record, tmp)),
                 (plot_path, lambda tmp: plot_corner(record, tmp))])
     shown = "; ".join(

@@ -80,8 +80,11 @@ def grid_moments(misfit, low, high, points=4001):
 
 
 @needs_blackjax
-def test_sampler_matches_the_posterior_on_a_grid(tmp_path):
-    """jaxflow sample end to end (command line, record, plot) against the grid.
+@pytest.mark.parametrize("chain_method", ["vectorized", "sequential"])
+def test_sampler_matches_the_posterior_on_a_grid(tmp_path, chain_method):
+    """jaxflow sample end to end (command line, record, plot) against the grid, with the chains
+    under vmap and one after another (the same keys, but not the same draws: NUTS amplifies the
+    batched misfit's round-off, so each method is checked against the grid on its own).
 
     Tolerances: 4 Monte Carlo standard errors, mean: sd / sqrt(ESS); sd: sd sqrt((kurtosis - 1)
     / (4 ESS)), the standard error of a sample sd with that kurtosis (ESS draws). Four standard
@@ -90,8 +93,10 @@ def test_sampler_matches_the_posterior_on_a_grid(tmp_path):
     campaign = write(tmp_path, one_stop=True)
     out, plot = tmp_path / "s.json", tmp_path / "s.png"
     assert main(["sample", str(campaign), "--json", str(out), "--plot", str(plot), "--chains",
-                 "2", "--warmup", "200", "--draws", "500", "--seed", "3", "--quiet"]) == 0
+                 "2", "--warmup", "200", "--draws", "500", "--seed", "3", "--chain-method",
+                 chain_method, "--quiet"]) == 0
     record = json.loads(out.read_text())
+    assert record["chain_method"] == chain_method
     assert KEYS <= set(record) and plot.stat().st_size > 0
     assert set(record["parameters"]) == {"nu"} and set(record["parameters"]["nu"]) == SUMMARY
     assert len(record["draws"]["nu"]) == 2 * 500
@@ -186,6 +191,36 @@ def test_bad_sampler_options_exit_2(tmp_path, capsys, option, value):
                  value]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and option in err[0] and "must be an integer" in err[0]
+    assert not (tmp_path / "s.json").exists()
+
+
+def test_auto_runs_chains_in_turn_on_one_cpu_device_and_at_once_on_several():
+    from jaxflow.calibrate.sample import resolved_chain_method
+    assert [resolved_chain_method(m) for m in ("vectorized", "sequential")] == [
+        "vectorized", "sequential"]
+    code = ("import jax; from jaxflow.calibrate.sample import resolved_chain_method; "
+            "print(len(jax.devices()), resolved_chain_method('auto'))")
+    for flags, expected in (("", "1 sequential"),
+                            ("--xla_force_host_platform_device_count=2", "2 vectorized")):
+        run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             cwd=ROOT, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin",
+                                            "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"})
+        assert run.stdout.split() == expected.split(), run.stderr
+
+
+@needs_blackjax
+def test_bad_chain_method_is_refused_in_one_line(tmp_path, capsys):
+    campaign = write(tmp_path)
+    with pytest.raises(SystemExit) as exit_:
+        main(["sample", str(campaign), "--json", str(tmp_path / "s.json"), "--chain-method",
+              "parallel"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_.value.code == 2 and len(err) == 1 and "--chain-method" in err[0]
+    assert "'parallel'" in err[0] and "vectorized" in err[0] and "sequential" in err[0]
+    from jaxflow.calibrate.sample import sample
+    with pytest.raises(ValueError, match=r"--chain-method = 'parallel' must be one of "
+                                         r"auto, vectorized, sequential"):
+        sample(load_campaign(campaign), chain_method="parallel")
     assert not (tmp_path / "s.json").exists()
 
 

@@ -14,9 +14,11 @@ mode behind a custom VJP (:meth:`Misfit.objective`), which NUTS's reverse-mode c
 Chains start at the best fit (a fit is run first unless one is given), each moved by a draw of
 the Gauss-Newton covariance in x; that covariance is also the initial inverse mass matrix (dense)
 of BlackJAX's window adaptation (Stan's: step size by dual averaging, mass matrix from the
-windows' draws), run on every chain at once under ``jax.vmap``, the chains sharded over the
-devices as :func:`~jaxflow.simulate.simulate_batch` shards a batch (a host callback counts its
-steps for the progress lines). Draws follow in chunks (a progress line after each).
+windows' draws), run either on every chain at once under ``jax.vmap``, the chains sharded over
+the devices as :func:`~jaxflow.simulate.simulate_batch` shards a batch, or on one chain after
+another, which keeps the solver's skipped steps skipped (the default on a single CPU device; a
+host callback counts the steps for the progress lines). Draws follow in chunks (a progress line
+after each).
 
 Diagnostics: R-hat and bulk ESS of Vehtari et al. (2021), BlackJAX's
 ``potential_scale_reduction`` and ``effective_sample_size`` applied to the rank-normalised draws
@@ -141,22 +143,52 @@ def _shard(tree):
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec("chains")))
 
 
-def run_chains(logdensity, x0, key, *, warmup, draws, inverse_mass=None, progress=None):
-    """NUTS on every row of x0 (chains, n) at once: window adaptation for ``warmup`` steps, then
-    ``draws`` draws. Returns (positions (chains, draws, n), info dict, timings)."""
+CHAIN_METHODS = ("auto", "vectorized", "sequential")
+
+
+def resolved_chain_method(chain_method):
+    """"auto": one chain after another on a single CPU device, where a batch of chains runs no
+    faster than its chains in turn and pays for the steps they would skip (docs/sampler_cost.md);
+    vectorized where the chains can run in parallel (several devices, or an accelerator)."""
+    if chain_method not in CHAIN_METHODS:
+        raise ValueError(f"--chain-method = {chain_method!r} must be one of "
+                         f"{', '.join(CHAIN_METHODS)}")
+    if chain_method != "auto":
+        return chain_method
+    devices = jax.devices()
+    return "sequential" if len(devices) == 1 and devices[0].platform == "cpu" else "vectorized"
+
+
+def run_chains(logdensity, x0, key, *, warmup, draws, inverse_mass=None, progress=None,
+               chain_method="auto"):
+    """NUTS on every row of x0 (chains, n): window adaptation for ``warmup`` steps, then
+    ``draws`` draws. Returns (positions (chains, draws, n), info dict, timings).
+
+    chain_method: "vectorized" runs the chains at once under ``jax.vmap`` (sharded over the
+    devices); "sequential" runs them one after another with the same compiled program and the
+    same random keys (each chain is the same Markov chain up to the batched misfit's round-off,
+    which NUTS amplifies: the draws differ, the posterior does not); "auto" (the default): see
+    :func:`resolved_chain_method`. Under ``vmap``
+    every conditional of the solver becomes a select, so a vectorized chain pays for the steps
+    it would skip (after the stop, past the last observation) and for the longest trajectory of
+    the batch; sequential chains do not (docs/sampler_cost.md measures the trade)."""
     import blackjax
 
+    chain_method = resolved_chain_method(chain_method)
     progress = progress or (lambda msg: None)
     chains, n = x0.shape
     imm = jnp.asarray(inverse_mass if inverse_mass is not None else np.eye(n))
     every, seen = max(1, math.ceil(warmup / CHUNKS)), []
+    sequential = chain_method == "sequential"
+    label = [""]  # "chain c/C: " while one chain runs at a time
 
-    def tick():  # on the host, once per warm-up step of all the chains together
+    def tick():  # on the host, once per warm-up step (of all the chains together, or of one)
         seen.append(time.perf_counter())
         done = len(seen)
         if done % every == 0 or done == warmup:
             elapsed = seen[-1] - seen[0]
-            progress(f"jaxflow sample: warm-up step {done}/{warmup} of {chains} chains; elapsed "
+            who = label[0] or f"of {chains} chains"
+            progress(f"jaxflow sample: warm-up step {done}/{warmup} {who}; elapsed "
                      f"{elapsed:.0f} s, about {elapsed / max(done - 1, 1) * (warmup - done):.0f}"
                      " s left")
 
@@ -169,33 +201,63 @@ def run_chains(logdensity, x0, key, *, warmup, draws, inverse_mass=None, progres
         initial_inverse_mass_matrix=imm, target_acceptance_rate=TARGET_ACCEPTANCE,
         adaptation_info_fn=count)
     warm_key, draw_key = jax.random.split(key)
+    warm_keys = jax.random.split(warm_key, chains)
 
     def adapt(k, x):
         (state, parameters), _ = adaptation.run(k, x, num_steps=warmup)
         return state, parameters
 
     start = time.perf_counter()
-    states, parameters = jax.block_until_ready(jax.jit(jax.vmap(adapt))(
-        *_shard((jax.random.split(warm_key, chains), x0))))
+    if sequential:
+        adapt_one, results = jax.jit(adapt), []
+        for c in range(chains):
+            label[0], seen[:] = f"of chain {c + 1}/{chains}", []
+            results.append(jax.block_until_ready(adapt_one(warm_keys[c], jnp.asarray(x0[c]))))
+        label[0] = ""
+        states, parameters = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *results)
+    else:
+        states, parameters = jax.block_until_ready(jax.jit(jax.vmap(adapt))(
+            *_shard((warm_keys, x0))))
     warm_time = time.perf_counter() - start
     progress(f"jaxflow sample: warm-up of {warmup} steps on {chains} chains done in "
              f"{warm_time:.0f} s (with compilation)")
 
     chunk = max(1, math.ceil(draws / CHUNKS))
 
+    def nuts_step(state, p, kk):
+        return blackjax.nuts(logdensity, **p).step(kk, state)
+
+    def record(state, info):
+        return (state.position, info.is_divergent, info.acceptance_rate,
+                info.num_integration_steps)
+
     @jax.jit
     def run(states, parameters, key):
         def one(carry, k):
-            def nuts_step(state, p, kk):
-                return blackjax.nuts(logdensity, **p).step(kk, state)
             state, info = jax.vmap(nuts_step)(carry, parameters, jax.random.split(k, chains))
-            return state, (state.position, info.is_divergent, info.acceptance_rate,
-                           info.num_integration_steps)
+            return state, record(state, info)
         return jax.lax.scan(one, states, jax.random.split(key, chunk))
+
+    @jax.jit
+    def run_one(state, parameters, key, c):  # chain c alone, with the keys of the vmapped run
+        def one(carry, k):
+            state, info = nuts_step(carry, parameters, jax.random.split(k, chains)[c])
+            return state, record(state, info)
+        return jax.lax.scan(one, state, jax.random.split(key, chunk))
+
+    def chain(tree, c):
+        return jax.tree_util.tree_map(lambda a: a[c], tree)
+
+    def run_sequential(states, parameters, key):
+        got = [run_one(chain(states, c), chain(parameters, c), key, c) for c in range(chains)]
+        # (state, outputs) of each chain, stacked along the chain axis as vmap does
+        return (jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[g[0] for g in got]),
+                jax.tree_util.tree_map(lambda *a: jnp.stack(a, axis=1), *[g[1] for g in got]))
 
     out, begun = [], time.perf_counter()
     for i, k in enumerate(jax.random.split(draw_key, math.ceil(draws / chunk))):
-        states, got = jax.block_until_ready(run(states, parameters, k))
+        states, got = jax.block_until_ready(
+            (run_sequential if sequential else run)(states, parameters, k))
         out.append([np.asarray(a) for a in got])
         done = min((i + 1) * chunk, draws)
         elapsed = time.perf_counter() - begun
@@ -221,10 +283,11 @@ def summary(values):
 
 @x64
 def sample(campaign, *, chains=4, draws=1000, warmup=1000, seed=0, fit=None, log=None,
-           progress=None):
+           progress=None, chain_method="auto"):
     """Sample the posterior of ``campaign``'s free parameters (module docstring); returns the
     JSON-ready record (calibration/README.md). fit: a fit record of this campaign to start from
-    (default: :func:`~jaxflow.calibrate.fit.calibrate` is run first)."""
+    (default: :func:`~jaxflow.calibrate.fit.calibrate` is run first); chain_method: "auto",
+    "vectorized" or "sequential" (:func:`run_chains`; the record holds the one that ran)."""
     require_blackjax()
     from jaxflow.calibrate.fit import X_LIMIT, calibrate
     from jaxflow.calibrate.model import Misfit
@@ -235,6 +298,7 @@ def sample(campaign, *, chains=4, draws=1000, warmup=1000, seed=0, fit=None, log
             raise ValueError(f"{option} = {value!r} must be an integer in [{low}, 1000000]")
     if not (isinstance(seed, int) and 0 <= seed < 2**63):
         raise ValueError(f"--seed = {seed!r} must be an integer in [0, 2^63)")
+    chain_method = resolved_chain_method(chain_method)
     log = log or (lambda msg: None)
     progress = progress or (lambda msg: None)
     start = time.perf_counter()
@@ -252,7 +316,8 @@ def sample(campaign, *, chains=4, draws=1000, warmup=1000, seed=0, fit=None, log
     progress(f"jaxflow sample: {chains} chains of {warmup} warm-up steps and {draws} draws from "
              f"the best fit; compiling ...")
     positions, info, timings = run_chains(logdensity, x0, key_run, warmup=warmup, draws=draws,
-                                          inverse_mass=cov, progress=progress)
+                                          inverse_mass=cov, progress=progress,
+                                          chain_method=chain_method)
     physical = np.asarray(jax.vmap(jax.vmap(misfit.to_physical))(jnp.asarray(positions)))
     if not np.isfinite(physical).all():
         raise ValueError(f"{campaign.path}: the chains reached parameters that are not finite; "
@@ -268,7 +333,8 @@ def sample(campaign, *, chains=4, draws=1000, warmup=1000, seed=0, fit=None, log
         "priors": {p.name: (p.prior[0] if p.prior[0] == "uniform" else
                             {"normal": [p.prior[1], p.prior[2]]}) for p in campaign.free},
         "parameters": parameters, "divergences": divergences,
-        "chains": chains, "warmup": warmup, "draws_per_chain": draws, "seed": seed,
+        "chains": chains, "chain_method": chain_method, "warmup": warmup,
+        "draws_per_chain": draws, "seed": seed,
         "acceptance_rate": float(np.mean(info["acceptance"])),
         "step_size": info["step_size"],
         "mean_integration_steps": float(np.mean(info["integration_steps"])),
