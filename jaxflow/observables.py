@@ -93,11 +93,6 @@ def interface_position(U, h, C0):
     return interface_positions(U[None], h, C0)[0]
 
 
-# the profile's own curvature (relative to C0, as sqrt) below which interface_positions uses it:
-# fully below Q_LO, blended up to Q_HI; Q_MIN bounds the division where cells are all but at rest
-Q_LO, Q_HI, Q_MIN = 0.5, 0.8, 0.05
-
-
 def interface_positions(U, h, C0):
     """:func:`interface_position` of every row of U, shape (K, nz) [m]; C0 a scalar or (K,).
 
@@ -109,21 +104,6 @@ def interface_positions(U, h, C0):
     not act. It acts where the parabola has not formed (early in a run, or as theta -> delta where
     it is wider than the layer), and there it stops b from dropping towards the bed.
 
-    A profile flatter than the model's parabola: C0 = S / nu is the curvature at the interface
-    itself (eq. 7), but as the layer decelerates towards its stop the curvature a cell or two
-    above it falls well below C0 (U_t < 0 there, nu U_ZZ = S + U_t), and sqrt(2 U_j / C0)
-    underestimates the distance: with C0 alone b was 3.7 to 3.9 cells too high in the last 2% of
-    the default run, at every nz. The profile's own curvature, relative to C0, is
-    q_j^2 with q_j = sqrt(x_{j+1}) - sqrt(x_j) (q = 1 on the model's parabola, whatever b); where
-    q_j < Q_HI the distance r_j is divided by a q that blends from 1 at Q_HI to q_j at Q_LO (C^1),
-    so that each estimate b_j is exact on a parabola of any curvature below Q_LO^2 C0 (the
-    resting floor below still counts cells by C0's threshold, and near a stop that helps). Above
-    Q_HI nothing changes: the whole run but its end (at nz = 100 the weighted q is >= 0.96 over
-    [0.05, 0.5] t_stop and >= 0.81 up to 0.97 t_stop, falling to 0.13 on average in the last
-    0.2%). The default run's interface is then within 0.5 to 0.8 cell of an nz = 1600 run over
-    the last 2% of the run at nz = 50 to 400 (tests/test_projection.py), and unchanged to 4e-3
-    cell over [0.05, 0.95] t_stop at nz = 100 (0 at nz >= 200).
-
     Both row sums (the weighted estimates and the resting count) are taken by one matrix product
     with a vector of ones: on the CPU, XLA runs that far faster than a row reduction of a fused
     elementwise expression, and this reconstruction is the costliest part of a block of steps.
@@ -132,10 +112,6 @@ def interface_positions(U, h, C0):
     dz = h / nz
     x = U / (0.5 * jnp.reshape(C0, (-1, 1)) * dz**2)  # U / threshold; one C0, or one per row
     r = safe_sqrt(x)  # the distance sqrt(2 U / C0) to the interface on the parabola, in cells
-    q = jnp.diff(r, append=2.0 * r[..., -1:] - r[..., -2:-1], axis=-1)  # top: the pair below's
-    q = jnp.clip(q, Q_MIN, 1.0)
-    s = jnp.clip((q - Q_LO) / (Q_HI - Q_LO), 0.0, 1.0)
-    r = r / (q + (1.0 - q) * (s * s * (3.0 - 2.0 * s)))  # the distance on the profile's parabola
     Z = (jnp.arange(nz, dtype=U.dtype) + 0.5) * dz
     psi = _ramp(r)
     w = jnp.diff(psi, prepend=0.0, axis=-1)

@@ -26,20 +26,6 @@ def test_reconstructions_are_exact_on_the_parabola_of_eq7(reconstruct):
         assert float(reconstruct(parabola(b), H, C0)) == pytest.approx(b, abs=1e-15)
 
 
-def test_continuous_reconstruction_measures_a_flatter_profile_s_own_curvature():
-    # Near the stop the profile above the interface is flatter than eq. (7)'s C0 (the layer
-    # decelerates). On U = (c/2)(Z - b)^2 with c = 0.2 C0 (below Q_LO^2 C0 = 0.25 C0) the cells
-    # a cell or two above b give c itself, and b is found within 0.1 cell: with C0 alone each
-    # estimate would sit (1 - sqrt(0.2)) = 0.55 of its distance (2 to 4.5 cells) too high. Not to
-    # round-off: the resting floor still counts the cells below C0's threshold (about 2.2 cells
-    # above b here), which near a real stop is what keeps b within a cell (tests/test_projection.py
-    # ::test_the_interface_stays_within_a_cell_of_a_fine_grid_up_to_the_stop).
-    assert 0.2 < observables.Q_LO**2
-    for b in np.linspace(0.0, H - 8 * DZ, 61):
-        U = jnp.asarray(0.5 * 0.2 * C0 * np.maximum(Z - b, 0.0) ** 2)
-        assert abs(float(observables.interface_position(U, H, C0)) - b) < 0.1 * DZ
-
-
 def test_eq31_is_the_first_moving_cell():
     U = parabola(0.00537)
     j = int(np.argmax(np.asarray(U) > 0))

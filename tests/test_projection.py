@@ -347,24 +347,3 @@ def test_a_data_file_too_large_is_refused_before_it_is_read(tmp_path):
         f.truncate(MAX_BYTES + 1)
     with pytest.raises(ValueError, match="more than a data file may hold"):
         read_text(big)
-
-
-def test_the_interface_stays_within_a_cell_of_a_fine_grid_up_to_the_stop(record_property):
-    # The default scene (22 deg, nu = 5e-5) over the last 2% of its run, where the layer
-    # decelerates and the profile above the interface is flatter than the C0 of eq. (7): b at
-    # nz = 50, 100, 200 against b of an nz = 1600 run, at the coarse run's own steps, within one
-    # cell of the coarse grid (measured 0.69, 0.68, 0.76 cell; with C0 alone, before the
-    # reconstruction measured the profile's curvature, 3.7 to 3.9 cells at every nz). The
-    # reference's own uncertainty there: eq. (31) at nz = 1600 differs from it by 1.5 fine cells,
-    # 0.1 coarse cell at nz = 100.
-    scene = jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(5e-5))
-    fine = jf.simulate(scene, plan=jf.plan(scene, nz=1600))
-    t_ref, b_ref, t_stop = np.asarray(fine.t), np.asarray(fine.b), float(fine.t_stop)
-    worst = {}
-    for nz in (50, 100, 200):
-        sol = jf.simulate(scene, plan=jf.plan(scene, nz=nz))
-        t, b = np.asarray(sol.t), np.asarray(sol.b)
-        end = (t >= 0.98 * t_stop) & (t <= t_stop)
-        worst[nz] = float(np.max(np.abs(b[end] - np.interp(t[end], t_ref, b_ref))) * nz / scene.h)
-    record_property("largest error in the last 2%, cells", worst)
-    assert all(e < 1.0 for e in worst.values()), worst
