@@ -180,7 +180,7 @@ def run_chains(logdensity, x0, key, *, warmup, draws, inverse_mass=None, progres
     imm = jnp.asarray(inverse_mass if inverse_mass is not None else np.eye(n))
     every, seen = max(1, math.ceil(warmup / CHUNKS)), []
     sequential = chain_method == "sequential"
-    label = [""]  # "chain c/C: " while one chain runs at a time
+    label, after = [""], [0]  # "of chain c/C" while one chain runs at a time; chains after it
 
     def tick():  # on the host, once per warm-up step (of all the chains together, or of one)
         seen.append(time.perf_counter())
@@ -188,9 +188,9 @@ def run_chains(logdensity, x0, key, *, warmup, draws, inverse_mass=None, progres
         if done % every == 0 or done == warmup:
             elapsed = seen[-1] - seen[0]
             who = label[0] or f"of {chains} chains"
+            left = elapsed / max(done - 1, 1) * (warmup - done + after[0] * warmup)
             progress(f"jaxflow sample: warm-up step {done}/{warmup} {who}; elapsed "
-                     f"{elapsed:.0f} s, about {elapsed / max(done - 1, 1) * (warmup - done):.0f}"
-                     " s left")
+                     f"{elapsed:.0f} s, about {left:.0f} s of warm-up left")
 
     def count(state, info, adaptation_state):
         # a callback without batched arguments fires once per step under vmap, not per chain
@@ -211,7 +211,7 @@ def run_chains(logdensity, x0, key, *, warmup, draws, inverse_mass=None, progres
     if sequential:
         adapt_one, results = jax.jit(adapt), []
         for c in range(chains):
-            label[0], seen[:] = f"of chain {c + 1}/{chains}", []
+            label[0], after[0], seen[:] = f"of chain {c + 1}/{chains}", chains - 1 - c, []
             results.append(jax.block_until_ready(adapt_one(warm_keys[c], jnp.asarray(x0[c]))))
         label[0] = ""
         states, parameters = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *results)
