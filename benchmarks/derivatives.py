@@ -73,19 +73,22 @@ def cases():
         slope = abs(float(jax.grad(f)(5e-5)))
         return f, 5e-5, 1.5 * (H / nz) / slope, 3, H / nz
 
-    def b_windowed(nz):  # the same, averaged over a Hann window of +-3 cells of travel
-        obs = WindowedInterface((0.3,), "bw", half_width=3 * (H / nz) / SPEED, points=97)
-        plan = jf.plan(constant(6e-5), nz=nz, t_end=0.5, samples=(0.3,), observe=(obs,))
-        f = lambda nu: jf.simulate(constant(nu), plan=plan).observed["bw"][0]  # noqa: E731
-        slope = abs(float(jax.grad(f)(5e-5)))
-        return f, 5e-5, 1.5 * (H / nz) / slope, 3, H / nz
+    def b_windowed(cells, method):  # the same, averaged over a Hann window of travel
+        def build(nz):
+            obs = WindowedInterface((0.3,), "bw", half_width=cells * (H / nz) / SPEED,
+                                    points=97, method=method)
+            plan = jf.plan(constant(6e-5), nz=nz, t_end=0.5, samples=(0.3,), observe=(obs,))
+            f = lambda nu: jf.simulate(constant(nu), plan=plan).observed["bw"][0]  # noqa: E731
+            slope = abs(float(jax.grad(f)(5e-5)))
+            return f, 5e-5, 1.5 * (H / nz) / slope, 3, H / nz
+        return build
 
     def misfit(window):  # chi-square of b at 12 times against data made at nu = 4e-5
         times = tuple(np.linspace(0.05, 0.6, 12).tolist())
 
         def build(nz):
             obs = () if not window else (WindowedInterface(
-                times, "bw", half_width=3 * (H / nz) / SPEED, points=97),)
+                times, "bw", half_width=3 * (H / nz) / SPEED, points=97, method=window),)
             plan = jf.plan(constant(5.5e-5), nz=nz, t_end=0.7, samples=times, observe=obs)
             data = np.asarray(jf.simulate(constant(4e-5), nz=400, t_end=0.7,
                                           samples=times).sample_b)
@@ -113,16 +116,56 @@ def cases():
 
     return [("t_stop wrt nu", "steps", t_stop_nu), ("t_stop wrt delta", "steps", t_stop_delta),
             ("b(0.3 s) wrt nu", "cells", b_at),
-            ("b(0.3 s), +-3-cell window, wrt nu", "cells", b_windowed),
-            ("misfit of b at 12 times wrt nu", "chi2", misfit(False)),
-            ("the same, +-3-cell windows", "chi2", misfit(True)),
+            ("b(0.3 s), +-3-cell window of the profile's b, wrt nu", "cells",
+             b_windowed(3.0, "profile")),
+            ("b(0.3 s), momentum, +-1.5-cell window, wrt nu", "cells",
+             b_windowed(1.5, "momentum")),
+            ("b(0.3 s), momentum, +-3-cell window, wrt nu", "cells", b_windowed(3.0, "momentum")),
+            ("misfit of b at 12 times wrt nu", "chi2", misfit(None)),
+            ("the same, b of the profile, +-3-cell windows", "chi2", misfit("profile")),
+            ("the same, momentum, +-3-cell windows", "chi2", misfit("momentum")),
             ("t_c wrt nu", "steps", lowest("t_c")),
             ("b_min wrt nu", "cells", lowest("b_min")),
             ("t_stop wrt mu2_deg (mu(I))", "steps", mu_i_t_stop)]
 
 
+def near_stop(sizes=SIZES, reference_nz=1600, cells=1.5):
+    """Largest distance [cells] of b from an nz = 1600 reference at 39 times in the last 2% of
+    the default run (22 deg, nu = 5e-5): b of the plan's reconstruction (sample_b) and b of the
+    momentum balance over +-``cells`` cells of travel. The reference is the momentum b of the
+    nz = 1600 run; the windows' widths come from its speed (the derivative of its sample_b on
+    400 times in the last 5%)."""
+    scene = constant(5e-5)
+    t_stop = float(jf.simulate(scene, nz=reference_nz, t_end=1.0).t_stop)
+    times = np.linspace(0.98, 0.999, 39) * t_stop
+    dense = np.linspace(0.95, 1.0, 400) * t_stop
+    b_dense = jf.simulate(scene, nz=reference_nz, t_end=1.0, samples=tuple(dense)).sample_b
+    speed = np.abs(np.interp(times, dense, np.gradient(np.asarray(b_dense), dense)))
+
+    def both(nz):
+        obs = WindowedInterface(tuple(times), "bw", half_width=tuple(cells * (H / nz) / speed))
+        sol = jf.simulate(scene, plan=jf.plan(scene, nz=nz, t_end=1.0, samples=tuple(times),
+                                              observe=(obs,)))
+        return np.asarray(sol.sample_b), np.asarray(sol.observed["bw"])
+
+    _, reference = both(reference_nz)
+    rows = []
+    for nz in sizes:
+        plain, momentum = both(nz)
+        rows.append(dict(nz=nz, reconstruction=float(np.max(np.abs(plain - reference))) * nz / H,
+                         momentum=float(np.max(np.abs(momentum - reference))) * nz / H))
+        print(f"last 2%: nz={nz:4d} reconstruction {rows[-1]['reconstruction']:.3f} cells, "
+              f"momentum {rows[-1]['momentum']:.3f} cells", file=sys.stderr, flush=True)
+    for key in ("reconstruction", "momentum"):
+        order = fitted_order(np.asarray(sizes, float), np.asarray([r[key] for r in rows]))
+        for r in rows:
+            r[key + "_order"] = order
+    return dict(t_stop=t_stop, reference_nz=reference_nz, cells=cells, rows=rows)
+
+
 def main():
     started = time.time()
+    stop = near_stop()
     rows = []
     for name, unit, build in cases():
         errors = []
@@ -142,7 +185,8 @@ def main():
     meta = dict(command="python benchmarks/derivatives.py", jax=jax.__version__,
                 machine=platform.processor() or platform.machine(),
                 wall_time_s=time.time() - started, points=POINTS, sizes=SIZES)
-    (ROOT / "docs" / "derivatives.json").write_text(json.dumps(dict(meta=meta, rows=rows),
+    (ROOT / "docs" / "derivatives.json").write_text(json.dumps(dict(meta=meta, rows=rows,
+                                                                    near_stop=stop),
                                                                indent=1) + "\n")
     lines = ["# Derivatives against the grid: do they converge?", "",
              f"Generated by `{meta['command']}` ({meta['wall_time_s']:.0f} s, JAX {jax.__version__}"
@@ -157,9 +201,22 @@ def main():
                      f"{r['wiggle']:.4f} {r['wiggle_unit']} | {r['order']:.2f} |")
     lines += ["", "Windows of the parameter: nu +-5% (t_stop, t_c, b_min, misfits), +-1.5 cells "
               "of interface travel (b at 0.3 s), delta +-0.1 deg, mu2 +-0.25 deg. Time windows of "
-              "b (observables.WindowedInterface): Hann weight over +-3 cells of interface travel "
-              "(half-width 3 dZ / 0.0098 m/s), 97 nodes. The misfit: b at 12 times in "
-              "[0.05, 0.6] s against b of an nz = 400 run at nu = 4e-5, sigma = 1e-4 m.", ""]
+              "b (observables.WindowedInterface, 97 nodes): a Hann weight over +-1.5 or +-3 "
+              "cells of interface travel (half-width N dZ / 0.0098 m/s), of the reconstructed b "
+              "(method 'profile') or of b from the momentum balance dM/dt = -S (h - b) "
+              "(method 'momentum'). The misfit: b at 12 times in [0.05, 0.6] s against b of an "
+              "nz = 400 run at nu = 4e-5, sigma = 1e-4 m.", "",
+              "## The interface near the stop", "",
+              f"Largest distance of b from the nz = {stop['reference_nz']} reference over 39 "
+              f"times in [0.98, 0.999] t_stop (t_stop = {stop['t_stop']:.6f} s, 22 deg, "
+              f"nu = 5e-5), in cells of each grid; momentum b over +-{stop['cells']} cells of "
+              "travel (see `near_stop` in the script).", "",
+              "| nz | reconstruction (sample_b) | momentum balance |", "| --- | --- | --- |"]
+    for r in stop["rows"]:
+        lines.append(f"| {r['nz']} | {r['reconstruction']:.3f} | {r['momentum']:.3f} |")
+    first = stop["rows"][0]
+    lines += ["", f"Fitted orders (cells against nz): reconstruction "
+              f"{first['reconstruction_order']:.2f}, momentum {first['momentum_order']:.2f}.", ""]
     (ROOT / "docs" / "derivatives.md").write_text("\n".join(lines))
 
 

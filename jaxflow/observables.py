@@ -310,8 +310,9 @@ class AtTimes:
         """The times [s] the driver evaluates ``of_block`` at (the observation's own times)."""
         return self.times
 
-    def combine(self, values):
-        """The result from the values at :meth:`nodes` (as they are)."""
+    def combine(self, values, scene=None):
+        """The result from the values at :meth:`nodes` (as they are); ``scene`` is the scene
+        simulated (traced: its parameters may be differentiated)."""
         return values
 
 
@@ -339,21 +340,37 @@ class WindowedInterface(Interface):
     parameters carries that wiggle at full size, whatever the grid (``docs/derivatives.md``). A
     window spanning a few cells of interface travel averages the wiggle out; its cost is the bias
     of any smoothing, about 0.13 ``half_width``^2 b''(t) (the Hann weight's variance), which a
-    window of a few cells makes smaller than a cell where b(t) is smooth. ``half_width`` [s]
-    (> 0; one for all times or one per time), ``points``: nodes per window (odd, >= 5; the ends
-    carry no weight); the window is shortened to fit in t >= 0 (at t = 0 it is b0, exact). Choose
-    the width from the interface's speed: ``benchmarks/derivatives.py`` uses 3 cells of travel,
-    as does a campaign's ``interface_window = 3``.
+    window of a few cells makes smaller than a cell where b(t) is smooth.
+
+    ``method``: what is averaged.
+
+    * ``"momentum"`` (default): b from the momentum balance. Eq. (3) integrated over (b, h), with
+      U = dU/dZ = 0 at the interface and dU/dZ = 0 at the surface, gives dM/dt = -S(t) (h - b)
+      for M = int_b^h U dZ and a source constant in depth; the projection scheme keeps this
+      balance exactly (the projection restores, cell by cell, the momentum the source removes
+      from the cells at rest). The weighted mean of b is then sum_k c_k [h + (M_{k+1} - M_k) /
+      (S(t_{k+1/2}) (t_{k+1} - t_k))] over the window's nodes, c_k the Hann weight at the
+      midpoints: it needs only the profile sums, it is as exact as M (an integral, far smoother
+      in the parameters than any pointwise reconstruction), and it stays within a fraction of a
+      cell up to the stop (``docs/derivatives.md``). Sources varying in depth (side walls) are
+      refused; with a source varying in time, S must keep away from 0 within each window.
+    * ``"profile"``: the mean of the plan's reconstruction of b from U at the nodes (any source).
+
+    ``half_width`` [s] (> 0; one for all times or one per time), ``points``: nodes per window
+    (odd, >= 5); the window is shortened to fit in t >= 0 (at t = 0 it is b0, exact). Choose the
+    width from the interface's speed: ``benchmarks/derivatives.py`` uses 1.5 and 3 cells of
+    travel, a campaign's ``interface_window = N`` uses N.
     """
 
     half_width: float | tuple = 0.0
-    points: int = 33
+    points: int = 97
+    method: str = "momentum"
 
     def _offsets(self):
         x = np.linspace(-1.0, 1.0, self.points)
         w = np.cos(0.5 * np.pi * x) ** 2
         t = np.asarray(self.times, float)
-        half = np.minimum(np.asarray(self.half_width, float), t)
+        half = np.minimum(np.asarray(self.half_width, float), t) * np.ones_like(t)
         return t[:, None] + half[:, None] * x[None], w / w.sum()
 
     def __post_init__(self):
@@ -368,13 +385,40 @@ class WindowedInterface(Interface):
         if not (isinstance(self.points, int) and self.points >= 5 and self.points % 2 == 1):
             raise ValueError(f"WindowedInterface: points = {self.points!r}; valid: an odd "
                              "integer >= 5")
+        if self.method not in ("momentum", "profile"):
+            raise ValueError(f"WindowedInterface: method = {self.method!r}; valid: 'momentum' "
+                             "or 'profile'")
+
+    def of_block(self, block):
+        if self.method == "profile":
+            return super().of_block(block)
+        return jnp.mean(block.U, axis=-1)  # M / h (a layer at rest: 0)
 
     def nodes(self):
         return tuple(self._offsets()[0].ravel().tolist())
 
-    def combine(self, values):
-        weights = self._offsets()[1]
-        return values.reshape(len(self.times), self.points) @ weights.astype(values.dtype)
+    def combine(self, values, scene=None):
+        if self.method == "profile":
+            weights = self._offsets()[1]
+            return values.reshape(len(self.times), self.points) @ weights.astype(values.dtype)
+        if scene is None or scene.source.depth_dependent:
+            raise ValueError("WindowedInterface: method = 'momentum' needs a source constant in "
+                             "depth (the balance dM/dt = -S (h - b)); use method = 'profile'")
+        nodes, _ = self._offsets()
+        span = np.diff(nodes, axis=1)  # (times, points - 1), 0 where the window is empty (t = 0)
+        mid = 0.5 * (nodes[:, 1:] + nodes[:, :-1])
+        c = np.cos(0.5 * np.pi * np.linspace(-1.0, 1.0, self.points)[1:] - 0.5 * np.pi
+                   / (self.points - 1)) ** 2
+        c = c / c.sum()  # the Hann weight at the midpoints
+        dtype = values.dtype
+        M = scene.h * values.reshape(nodes.shape)
+        S = scene.source_at(jnp.asarray(mid, dtype), 0.0)
+        empty = span <= 0.0
+        step = jnp.asarray(np.where(empty, 1.0, span), dtype)
+        ok = S != 0.0
+        b_k = scene.h + (M[:, 1:] - M[:, :-1]) / (jnp.where(ok, S, 1.0) * step)
+        b = jnp.clip(jnp.where(ok, b_k, scene.h), 0.0, scene.h) @ jnp.asarray(c, dtype)
+        return jnp.where(jnp.asarray(empty[:, 0]), scene.b0, b)
 
 
 def requests(plan):

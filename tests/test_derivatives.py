@@ -86,11 +86,11 @@ def test_the_lowest_interface_moves_on_continuously_when_it_reaches_the_bed():
     assert np.all(g[inner] > 1e3)  # s per m^2/s: the bed time moves, it is not stuck at a sample
 
 
-def windowed_b_derivative_error(nz, cells=3.0, points=97):
+def windowed_b_derivative_error(nz, cells=3.0, method="momentum", points=97):
     """rms relative error of d b(0.3 s)/d nu over +-1.5 cells of interface travel, for b plain
     (sample_b) and averaged over a Hann window of +-``cells`` cells of travel
-    (observables.WindowedInterface); the reference is the derivative of a cubic fitted to 41
-    values. Returns (plain, windowed, windowed b - plain b at nu = NU in cells)."""
+    (observables.WindowedInterface, ``method``); the reference is the derivative of a cubic
+    fitted to 41 values. Returns (plain, windowed, windowed b - plain b at nu = NU in cells)."""
     from jaxflow.observables import WindowedInterface
 
     scene = jf.Scene.from_degrees(22.0)
@@ -99,7 +99,8 @@ def windowed_b_derivative_error(nz, cells=3.0, points=97):
         return scene.replace(rheology=jf.ConstantViscosity(nu))
     dz = float(scene.h) / nz
     speed = 0.0098  # m/s: db/dt at 0.3 s (fitted to the records of an nz = 50..400 run)
-    obs = WindowedInterface((0.3,), "bw", half_width=cells * dz / speed, points=points)
+    obs = WindowedInterface((0.3,), "bw", half_width=cells * dz / speed, points=points,
+                            method=method)
     plan = jf.plan(of(1.2 * NU), nz=nz, t_end=0.5, samples=(0.3,), observe=(obs,))
 
     def both(nu):
@@ -119,18 +120,83 @@ def windowed_b_derivative_error(nz, cells=3.0, points=97):
     return errors[0], errors[1], float(v[middle, 1] - v[middle, 0]) / dz
 
 
-def test_a_window_of_a_few_cells_removes_the_interface_wiggle_from_the_derivative():
+@pytest.mark.parametrize("method", ["momentum", "profile"])
+def test_a_window_of_a_few_cells_removes_the_interface_wiggle_from_the_derivative(method):
     # The plain b(0.3 s) derivative wiggles each time the interface crosses a cell: measured
     # 6.3% and 6.8% rms at nz = 50 and 100, at every nz alike (docs/derivatives.md). Averaged
-    # over +-3 cells of travel (97 nodes) it is measured 0.19% and 0.11%. Bounds: the issue's 1%
-    # for the windowed derivative; 3% for the plain one, so that the test fails if the wiggle the
-    # window removes is no longer there to remove (the test would then prove nothing). The
-    # window's bias (0.13 half_width^2 b'') is measured 0.06 and 0.04 cell: bound 0.2 cell.
+    # over +-3 cells of travel (97 nodes) it is measured 0.19% and 0.11% (b of the profile) and
+    # 0.07% at nz = 100 (b of the momentum balance). Bounds: the issue's 1% for the windowed
+    # derivative; 3% for the plain one, so that the test fails if the wiggle the window removes
+    # is no longer there to remove (the test would then prove nothing). The window's bias
+    # (0.13 half_width^2 b'') is measured 0.06 and 0.04 cell: bound 0.2 cell.
     for nz in (50, 100):
-        plain, windowed, bias = windowed_b_derivative_error(nz)
+        plain, windowed, bias = windowed_b_derivative_error(nz, method=method)
         assert windowed < 1e-2, (nz, windowed)
         assert plain > 3e-2, (nz, plain)
         assert abs(bias) < 0.2, (nz, bias)
+
+
+def test_the_momentum_b_derivative_error_falls_with_the_grid():
+    # b(0.3 s) of the momentum balance over +-1.5 cells of travel: the rms error of its nu
+    # derivative is measured 0.090%, 0.029%, 0.012% at nz = 100, 200, 400 (fitted order 1.45,
+    # docs/derivatives.md); b of the profile over +-3 cells stalls at about 0.1% (order 0.11),
+    # and so does the plain b at 6-9%. The test fails if the error stops falling: fitted order
+    # >= 1 over nz = 50, 100, 200 (the issue's bound), each below the issue's 1%.
+    from jaxflow.convergence import fitted_order
+
+    sizes = (50, 100, 200)
+    errors = [windowed_b_derivative_error(nz, cells=1.5)[1] for nz in sizes]
+    assert max(errors) < 1e-2, errors
+    order = fitted_order(np.asarray(sizes, float), np.asarray(errors))
+    assert order >= 1.0, (order, errors)
+
+
+def test_the_momentum_window_is_exact_where_the_momentum_is_quadratic_in_time():
+    # combine() alone, on values made by hand: M(t) = M0 - S (h - b0) t + S v t^2 / 2 is the
+    # momentum of an interface b = b0 + v t under a constant S (dM/dt = -S (h - b)); a midpoint
+    # difference of a quadratic is its exact derivative, and a symmetric weight leaves the
+    # linear b unchanged, so the window gives b(t) to round-off (1e-15 m), the window shortened
+    # at t = 0.01 s and b0 at t = 0. A source varying in depth is refused.
+    from jaxflow.observables import WindowedInterface
+
+    scene = jf.Scene.from_degrees(22.0)
+    S, h, b0, v = float(scene.source_term), float(scene.h), float(scene.b0), 0.01
+    times = (0.0, 0.01, 0.2, 0.5)
+    obs = WindowedInterface(times, "bw", half_width=0.05, points=9)
+    t = np.asarray(obs.nodes())
+    M = 1e-3 - S * (h - b0) * t + 0.5 * S * v * t**2
+    with jax.enable_x64(True):
+        got = np.asarray(obs.combine(jnp.asarray(M / h), scene))
+    np.testing.assert_allclose(got, b0 + v * np.asarray(times), rtol=0, atol=1e-15)
+    walls = scene.replace(source=jf.SideWalls(mu_w=0.1, width=0.1))
+    with pytest.raises(ValueError, match="method = 'profile'"):
+        obs.combine(jnp.asarray(M / h), walls)
+
+
+def test_the_interface_near_the_stop_is_within_a_cell():
+    # The last 2% of the default run (22 deg, nu = 5e-5), 39 times: b of the momentum balance
+    # over +-1.5 cells of travel, against the same at nz = 800. Measured against nz = 1600:
+    # 0.77 and 0.37 cell at nz = 50 and 100 (the reconstruction's sample_b: 3.6 and 3.7 cells;
+    # docs/derivatives.md). Bounds: the issue's one cell, and the error in cells falling with
+    # the grid (order about 1.1 measured: nz = 100 below 0.7 times nz = 50).
+    from jaxflow.observables import WindowedInterface
+
+    scene = jf.Scene.from_degrees(22.0, rheology=jf.ConstantViscosity(NU))
+    h = float(scene.h)
+    reference = jf.simulate(scene, nz=800, t_end=1.0)
+    times = tuple(np.linspace(0.98, 0.999, 39) * float(reference.t_stop))
+    probe = jf.simulate(scene, nz=800, t_end=1.0, samples=times)
+    speed = np.abs(np.gradient(np.asarray(probe.sample_b), np.asarray(times)))
+
+    def momentum_b(nz):
+        obs = WindowedInterface(times, "bw", half_width=tuple(1.5 * (h / nz) / speed))
+        plan = jf.plan(scene, nz=nz, t_end=1.0, observe=(obs,))
+        return np.asarray(jf.simulate(scene, plan=plan).observed["bw"])
+
+    truth = momentum_b(800)
+    cells = [np.max(np.abs(momentum_b(nz) - truth)) * nz / h for nz in (50, 100)]
+    assert max(cells) < 1.0, cells
+    assert cells[1] < 0.7 * cells[0], cells
 
 
 def test_a_windowed_interface_is_the_weighted_mean_of_b():
@@ -143,7 +209,7 @@ def test_a_windowed_interface_is_the_weighted_mean_of_b():
 
     scene = jf.Scene.from_degrees(22.0, rheology=jf.Inviscid())
     times = (0.0, 0.01, 0.2, 0.5)
-    obs = WindowedInterface(times, "bw", half_width=0.05, points=9)
+    obs = WindowedInterface(times, "bw", half_width=0.05, points=9, method="profile")
     sol = jf.simulate(scene, plan=jf.plan(scene, observe=(obs,), t_end=1.0))
     expected = np.asarray(analytic.interface(scene, jnp.asarray(times)))
     np.testing.assert_allclose(np.asarray(sol.observed["bw"]), expected, rtol=0, atol=1e-15)
@@ -151,3 +217,5 @@ def test_a_windowed_interface_is_the_weighted_mean_of_b():
         WindowedInterface(times, "bw", half_width=0.0)
     with pytest.raises(ValueError, match="points = 4"):
         WindowedInterface(times, "bw", half_width=0.01, points=4)
+    with pytest.raises(ValueError, match="method = 'spline'"):
+        WindowedInterface(times, "bw", half_width=0.01, method="spline")

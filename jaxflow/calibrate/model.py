@@ -18,7 +18,8 @@ is reconstructed only at the observation times, from the profiles of the two ste
 (``Solution.sample_b``: b interpolated between the two steps, or, where C0 depends on the
 interface, b of the profile interpolated to the time; with the campaign's ``interface_window``
 > 0, b averaged over a Hann window of that many cells of interface travel each side,
-:class:`~jaxflow.observables.WindowedInterface`), and the steps after the stop are skipped
+:class:`~jaxflow.observables.WindowedInterface`: b of the momentum balance where S is constant,
+the reconstruction's b where S varies in time or depth), and the steps after the stop are skipped
 (``economical=False`` runs every slope to its stopping bound, records b at every step and skips
 nothing, to measure what this saves: ``benchmarks/run_length.py``). The slopes run with
 ``adjoint="forward"`` (:class:`~jaxflow.timegrid.Plan`): a loop that ends at the stop, which every
@@ -197,8 +198,13 @@ class Misfit:
         every = timegrid.BLOCK_STEPS
         window = ()
         if c.interface_window > 0.0 and sample_times:  # b averaged over a few cells of travel
+            # b of the momentum balance where S is one number, else the reconstruction's
+            source = planning.source
+            method = ("profile" if source.depth_dependent or source.time_dependent
+                      else "momentum")
             window = (WindowedInterface(tuple(sample_times), "windowed_b", points=WINDOW_POINTS,
-                                        half_width=self._window_widths(interface, sample_times)),)
+                                        half_width=self._window_widths(interface, sample_times),
+                                        method=method),)
         plan = timegrid.plan(planning, nz=c.nz, t_end=t_end, snapshots=tuple(snap_times),
                              samples=() if window else tuple(sample_times), courant=c.courant,
                              record_every=every, stepping=c.stepping,

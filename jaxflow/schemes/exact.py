@@ -73,7 +73,8 @@ def solve(scene, plan):
         return Block(U=U, C0=jnp.ones_like(times), b=analytic.interface(scene, times),
                      locate=None)
 
-    observed = {r.field: r.combine(r.of_block(exact_block(r.nodes()))) for r in requests(plan)}
+    observed = {r.field: r.combine(r.of_block(exact_block(r.nodes())), scene)
+                for r in requests(plan)}
     # b_min = 0 where a phase of S < 0 erodes the whole bed
     return Solution.build(plan, t=t, b=b, t_stop=t_stop, Z=Z, U=None,
                           courant=jnp.zeros((), dtype), observed=observed)

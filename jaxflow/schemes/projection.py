@@ -634,14 +634,14 @@ def _run(scene, plan):
             w = w.reshape((-1,) + (1,) * (v.ndim - 1))
             first = jnp.reshape(lo == 0, w.shape)
             v0 = jnp.broadcast_to(r.of_block(initial), v.shape)
-            observed[r.field] = r.combine(jnp.where(first, (1.0 - w) * v0 + w * v, v))
+            observed[r.field] = r.combine(jnp.where(first, (1.0 - w) * v0 + w * v, v), scene)
             continue
         if keep:
             U, C0 = buf
             buf = r.of_block(Block(U=U, C0=C0, b=None, locate=locate))
         v = masked(need == 0, jnp.broadcast_to(r.of_block(initial), buf.shape), buf)
         w = w.reshape((-1,) + (1,) * (v.ndim - 1))
-        observed[r.field] = r.combine((1.0 - w) * v[:n] + w * v[n:])
+        observed[r.field] = r.combine((1.0 - w) * v[:n] + w * v[n:], scene)
     return Solution.build(
         plan, t=t, b=b, t_stop=state[1], Z=aux.Z, U=None, lowest=(t_c, b_min),
         courant=2.0 * scene.rheology.viscosity_bound(scene) * dt / aux.dz**2, dt=dt,
