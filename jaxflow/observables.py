@@ -370,7 +370,7 @@ class WindowedInterface(Interface):
         x = np.linspace(-1.0, 1.0, self.points)
         w = np.cos(0.5 * np.pi * x) ** 2
         t = np.asarray(self.times, float)
-        half = np.minimum(np.asarray(self.half_width, float), t) * np.ones_like(t)
+        half = np.minimum(np.asarray(self.half_width, float), t)
         return t[:, None] + half[:, None] * x[None], w / w.sum()
 
     def __post_init__(self):
@@ -407,9 +407,9 @@ class WindowedInterface(Interface):
         nodes, _ = self._offsets()
         span = np.diff(nodes, axis=1)  # (times, points - 1), 0 where the window is empty (t = 0)
         mid = 0.5 * (nodes[:, 1:] + nodes[:, :-1])
-        c = np.cos(0.5 * np.pi * np.linspace(-1.0, 1.0, self.points)[1:] - 0.5 * np.pi
-                   / (self.points - 1)) ** 2
-        c = c / c.sum()  # the Hann weight at the midpoints
+        x = np.linspace(-1.0, 1.0, self.points)
+        c = np.cos(0.25 * np.pi * (x[1:] + x[:-1])) ** 2  # the Hann weight at the midpoints
+        c = c / c.sum()
         dtype = values.dtype
         M = scene.h * values.reshape(nodes.shape)
         S = scene.source_at(jnp.asarray(mid, dtype), 0.0)
