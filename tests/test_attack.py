@@ -517,15 +517,18 @@ def test_kill_ctrl_c_in_calibrate_keeps_the_checkpoint(tiny, monkeypatch):
 
 
 def test_kill_a_real_sigint_exits_130_with_one_line(tiny, record_property):
-    # In CI (a cold compilation cache, two workers, JAX's cache lock switched on by a size limit)
-    # the SIGINT sent after step 2 was lost: the run went on to step 4 and exited 0, and every
-    # KeyboardInterrupt handler in jaxflow re-raises, so it was swallowed outside jaxflow. A
-    # user would press Ctrl-C again: the test sends SIGINT again whenever a further step line
-    # shows the previous one was lost (at most three in all, recorded), and asserts what the
-    # command does with the one it receives.
+    # The command runs as from an interactive shell, with Python's own Ctrl-C handler: a process
+    # started in the background of a non-interactive shell (as `bash .ci/run &` is) inherits
+    # SIGINT ignored, and Python then leaves it ignored, so that every SIGINT was lost (the run
+    # went on to step 4 and exited 0, measured). Should one still be lost, a user would press
+    # Ctrl-C again: the test sends SIGINT again whenever a further step line shows the previous
+    # one was lost (at most three in all, recorded), and asserts what the command does with the
+    # one it receives.
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     sent = 0
-    with subprocess.Popen([sys.executable, "-m", "jaxflow.cli", "calibrate", "c.toml", "--json",
+    command = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+               "from jaxflow.cli import main; sys.exit(main())")
+    with subprocess.Popen([sys.executable, "-c", command, "calibrate", "c.toml", "--json",
                            "r.json"], cwd=tiny, env=env, stderr=subprocess.PIPE,
                           text=True) as proc:
         rest = []
