@@ -4,7 +4,8 @@ For each observable y(p) and parameter p, the AD derivative of the projection sc
 on a fixed-grid plan, in float64) is compared with a smooth reference over a window of p: the
 derivative of a least-squares polynomial fitted to the values y(p) at the same points. The
 error is reported relative to the mean |reference| over the window (rms and max), at nz = 50 to
-400, with the order fitted to the rms errors against nz. The value's own wiggle (its largest
+400 (and 800 for d t_stop/d nu and the momentum b at 0.3 s), with the order fitted to the rms
+errors against nz. The value's own wiggle (its largest
 distance from the fitted polynomial, in cells or in steps) is reported too.
 
     python benchmarks/derivatives.py          # writes docs/derivatives.md and docs/derivatives.json
@@ -28,12 +29,14 @@ import numpy as np
 
 import jaxflow as jf
 from jaxflow.convergence import fitted_order
-from jaxflow.observables import WindowedInterface
+from jaxflow.observables import WindowedInterface, lowest_interface
 
 jax.config.update("jax_enable_x64", True)  # this script differentiates in float64
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 SIZES = (50, 100, 200, 400)
+FINE = 800  # the issue's finest grid, for the rows whose errors the issue bounds
+FINE_ROWS = ("t_stop wrt nu", "b(0.3 s), momentum, +-1.5-cell window, wrt nu")
 POINTS = 61
 H = 0.02
 SPEED = 0.0098  # m/s: db/dt of the default scene at 0.3 s (nz = 50..400 records), for the windows
@@ -100,10 +103,15 @@ def cases():
             return f, 5e-5, 0.05 * 5e-5, 4, 1.0
         return build
 
-    def lowest(field):
+    def lowest(field, reconstructed=False):  # the Solution's (momentum), or of the records
         def build(nz):
             plan = jf.plan(constant(5.5e-5), nz=nz, t_end=1.0)
-            f = lambda nu: getattr(jf.simulate(constant(nu), plan=plan), field)  # noqa: E731
+
+            def f(nu):
+                sol = jf.simulate(constant(nu), plan=plan)
+                if reconstructed:
+                    return lowest_interface(sol.t, sol.b)[field == "b_min"]
+                return getattr(sol, field)
             return f, 5e-5, 0.05 * 5e-5, 4, (H / nz if field == "b_min" else plan.dt)
         return build
 
@@ -126,6 +134,8 @@ def cases():
             ("the same, momentum, +-3-cell windows", "chi2", misfit("momentum")),
             ("t_c wrt nu", "steps", lowest("t_c")),
             ("b_min wrt nu", "cells", lowest("b_min")),
+            ("t_c of the reconstructed b, wrt nu", "steps", lowest("t_c", True)),
+            ("b_min of the reconstructed b, wrt nu", "cells", lowest("b_min", True)),
             ("t_stop wrt mu2_deg (mu(I))", "steps", mu_i_t_stop)]
 
 
@@ -169,7 +179,8 @@ def main():
     rows = []
     for name, unit, build in cases():
         errors = []
-        for nz in SIZES:
+        sizes = SIZES + ((FINE,) if name in FINE_ROWS else ())
+        for nz in sizes:
             t0 = time.time()
             f, p0, half, degree, scale = build(nz)
             rms, worst, wiggle = window_error(f, p0, half, degree)
@@ -179,8 +190,8 @@ def main():
             print(f"{name:28s} nz={nz:4d} rms {rms:8.3%} max {worst:8.3%} wiggle "
                   f"{wiggle / scale:.4f} {unit}  ({time.time() - t0:.0f} s)", file=sys.stderr,
                   flush=True)
-        order = fitted_order(np.asarray(SIZES, float), np.asarray(errors))
-        for row in rows[-len(SIZES):]:
+        order = fitted_order(np.asarray(sizes, float), np.asarray(errors))
+        for row in rows[-len(sizes):]:
             row["order"] = order
     meta = dict(command="python benchmarks/derivatives.py", jax=jax.__version__,
                 machine=platform.processor() or platform.machine(),
@@ -205,7 +216,10 @@ def main():
               "cells of interface travel (half-width N dZ / 0.0098 m/s), of the reconstructed b "
               "(method 'profile') or of b from the momentum balance dM/dt = -S (h - b) "
               "(method 'momentum'). The misfit: b at 12 times in [0.05, 0.6] s against b of an "
-              "nz = 400 run at nu = 4e-5, sigma = 1e-4 m.", "",
+              "nz = 400 run at nu = 4e-5, sigma = 1e-4 m. t_c and b_min: the Solution's, from "
+              "the momentum interface of every step (observables.lowest_of_balance), and, for "
+              "comparison, observables.lowest_interface of the same runs' reconstructed b (every "
+              f"step recorded). nz = {FINE}: the rows the issue bounds only.", "",
               "## The interface near the stop", "",
               f"Largest distance of b from the nz = {stop['reference_nz']} reference over 39 "
               f"times in [0.98, 0.999] t_stop (t_stop = {stop['t_stop']:.6f} s, 22 deg, "

@@ -193,6 +193,60 @@ def dense_crossing(t0, dt, m, valid=True, iterations=4):
     return t0 + dt * jnp.where(ok, quadratic, linear)
 
 
+def smooth_crossing(t0, dt, m, span, fallback, valid=True, iterations=4):
+    """The stop near [t0, t0 + dt] from a kernel-weighted fit of max U over ``span`` steps [s].
+
+    m = (m_{1-q}, ..., m_0 > 0, m_1 <= 0): max U of the q last moving profiles, at s = 1 - q, ...,
+    0 steps after t0, and of the stop's step before the projection (not used: see
+    :func:`dense_crossing`); q >= span + 3. The stop is t0 + r dt, r the root of the weighted
+    least-squares quadratic in x = (s - r)/span through the moving samples, with weights
+    (4 x (1 + x))^2 on -1 < x < 0 and 0 elsewhere (zero with its slope at both ends). The weights
+    move with the root: a sample enters and leaves the fit with zero weight and zero slope, so
+    the estimate has no jump as the stop passes from one step to the next.
+    :func:`dense_crossing`'s four-sample stencil jumps there, by about -4e-4 of a step at
+    22 deg, nu = 5e-5, at every nz, and those jumps add up to an error of d t_stop/d nu that
+    stops falling with the grid (docs/accuracy.md).
+
+    ``fallback``: an estimate of the stop [s] (:func:`dense_crossing`'s), returned where ``valid``
+    is False (fewer than q moving samples) or where the iteration does not settle on a falling
+    root in [-2, 2] steps. From it, the chord method on c_0(r) (c the fit's coefficients, by
+    Cramer's rule on the normal equations; the slope at the start, which includes the weights'
+    motion, kept) finds the root, samples and iterates held constant; one Newton step on the
+    samples themselves gives its derivative by the implicit function theorem.
+    """
+    m = jnp.asarray(m)
+    q = m.shape[0] - 1
+    nodes = jnp.arange(1 - q, 1, dtype=m.dtype)
+    moving = m[:-1]
+
+    def value(r, samples):  # c0, the weighted fit's value at s = r
+        x = (nodes - r) / span
+        w = jnp.where((x > -1.0) & (x < 0.0), (4.0 * x * (1.0 + x)) ** 2, 0.0)
+        x2 = x * x
+        terms = jnp.stack([w, w * x, w * x2, w * x2 * x, w * x2 * x2, w * samples,
+                           w * x * samples, w * x2 * samples])
+        # one product with a vector of ones: on the CPU, far faster than eight reductions
+        s0, s1, s2, s3, s4, y0, y1, y2 = terms @ jnp.ones(q, m.dtype)
+        # r in [-2, 2] keeps span - 1 >= 7 samples inside the weight: never singular
+        det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
+        c0 = y0 * (s2 * s4 - s3 * s3) - s1 * (y1 * s4 - s3 * y2) + s2 * (y1 * s3 - s2 * y2)
+        return c0 / det
+
+    frozen = jax.lax.stop_gradient(moving)
+    r = jax.lax.stop_gradient(jnp.clip((fallback - t0) / dt, -2.0, 2.0))
+    # the chord method on c0(r): the slope at the start (it includes the weights' motion) kept
+    slope = jax.grad(value)(r, frozen)
+    chord = jnp.where(slope < 0.0, slope, -1.0)
+    for _ in range(iterations):
+        r = jnp.clip(r - value(r, frozen) / chord, -2.0, 2.0)
+    r = jax.lax.stop_gradient(r)
+    slope = jax.grad(value)(r, frozen)
+    settled = jnp.sqrt(jnp.finfo(m.dtype).eps) * jnp.max(jnp.abs(frozen))  # far above round-off
+    ok = valid & (slope < 0.0) & (jnp.abs(value(r, frozen)) <= settled)
+    root = r - value(r, moving) / jnp.where(ok, slope, -1.0)
+    return jnp.where(ok, t0 + dt * root, fallback)
+
+
 def lowest_interface(t, b):
     """(t_c, b_min): time and depth of the lowest recorded interface (Figure 9) [s, m].
 
@@ -222,6 +276,128 @@ def lowest_interface(t, b):
     b_min = b1 + jnp.where(ok, slope * shift + a * shift**2, 0.0)
     on_bed = b1 <= 0.0
     return jnp.where(on_bed, _bed_contact_middle(t, b), t_c), jnp.maximum(b_min, 0.0)
+
+
+def _quadratic_fit(r, samples, span):
+    """(c0, c1, c2): the least-squares quadratic c0 + c1 x + c2 x^2 in x = (s - r) / span through
+    ``samples`` at s = 0, 1, ..., with weights (1 - x^2)^2 on |x| < 1 (zero with their slope at
+    both ends), by Cramer's rule on the normal equations."""
+    x = (jnp.arange(samples.shape[0], dtype=samples.dtype) - r) / span
+    x2 = x * x
+    w = jnp.where(x2 < 1.0, (1.0 - x2) ** 2, 0.0)
+    terms = jnp.stack([w, w * x, w * x2, w * x2 * x, w * x2 * x2, w * samples, w * x * samples,
+                       w * x2 * samples])
+    # one product with a vector of ones: on the CPU, far faster than eight reductions
+    s0, s1, s2, s3, s4, y0, y1, y2 = terms @ jnp.ones(samples.shape[0], samples.dtype)
+    det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
+    c0 = y0 * (s2 * s4 - s3 * s3) - s1 * (y1 * s4 - s3 * y2) + s2 * (y1 * s3 - s2 * y2)
+    c1 = s0 * (y1 * s4 - s3 * y2) - y0 * (s1 * s4 - s3 * s2) + s2 * (s1 * y2 - y1 * s2)
+    c2 = s0 * (s2 * y2 - y1 * s3) - s1 * (s1 * y2 - y1 * s2) + y0 * (s1 * s3 - s2 * s2)
+    return c0 / det, c1 / det, c2 / det
+
+
+def lowest_of_balance(b, dt, span, fallback, iterations=4):
+    """(t_c, b_min) [s, m] from the momentum interface of every step, located continuously.
+
+    ``b``: b_k = h + (M^{k+1} - M^k) / (S(t^k) dt) of steps k = 0, 1, ... (time (k + 1/2) dt),
+    M = int U dZ: the interface of the momentum balance dM/dt = -S (h - b) (eq. 3 integrated over
+    the depth, a source constant in depth), which the projection scheme keeps exactly: the
+    projection gives back, cell by cell, the momentum the source takes from the cells at rest.
+    On the bed it goes on below 0 (b_k = -nu dU/dZ(0) / S: the bed's friction beyond the weight
+    of the layer), so it stays smooth where the interface reaches the bed. It is far smoother in
+    time than the interface reconstructed from U, but not free of the grid: it steps by about
+    0.01 cell each time the interface crosses a cell face. Where the interface turns (the lowest
+    interface) it stays near one face for a long time, so no estimate local in time averages
+    that out: the derivative of b_min is 2.5-8 times closer to the model's than with the
+    reconstructed b, but does not converge with the grid either, and t_c, at the vertex of a
+    curve that moves by a thousandth of a cell over ten steps, is no better
+    (``docs/derivatives.md``).
+
+    t_c is the vertex of the weighted quadratic fit (:func:`_quadratic_fit`) over +-``span``
+    steps around it, found by the chord method from the lowest sample and differentiated
+    implicitly (one last Newton step on the samples), and b_min = max(fit value there, 0). A fit
+    over many steps has the derivative of sums of M at smooth weights; a single b_k has the jumpy
+    derivative of the cells the projection stops in its step. On the bed (fit value < 0), t_c is
+    the middle of the time on the bed, its ends the roots of the same fits around them (b_k
+    crossing 0), where the fit's half-width below 0 exceeds ``span`` steps, the vertex where it
+    is below span / 2, and a smooth blend of the two between: t_c moves on continuously where
+    b_min first reaches the bed, and then is the middle of the contact as in
+    :func:`lowest_interface`. ``fallback`` (:func:`lowest_interface` of the reconstructed b) is
+    returned where the window does not fit in the run (the lowest interface within span + 3 steps
+    of its start or end) or the iteration does not settle; a function returning it is called only
+    then.
+    """
+    n = b.shape[0]
+    half = span + 3
+    q = 2 * half + 1
+    dtype = b.dtype
+    frozen_b = jax.lax.stop_gradient(b)
+    i = jnp.argmin(frozen_b)
+    fits = (i >= half) & (i + half <= n - 1)
+    start = jnp.clip(i - half, 0, max(n - q, 0))
+    window = jax.lax.dynamic_slice(b, (start,), (min(q, n),))
+    frozen = jax.lax.stop_gradient(window)
+
+    def value(r, samples):
+        return _quadratic_fit(r, samples, span)[0]
+
+    def slope(r, samples):
+        return _quadratic_fit(r, samples, span)[1]
+
+    r = (i - start).astype(dtype)
+    chord = jax.grad(slope)(r, frozen)
+    chord = jnp.where(chord > 0.0, chord, 1.0)
+    for _ in range(iterations):
+        r = jnp.clip(r - slope(r, frozen) / chord, half - 2.0, half + 2.0)
+    r = jax.lax.stop_gradient(r)
+    curvature = jax.grad(slope)(r, frozen)
+    ok = fits & (curvature > 0.0) & (jnp.abs(slope(r, frozen)) <= 1e-6 * curvature)
+    r = r - slope(r, window) / jnp.where(ok, curvature, 1.0)  # the implicit function theorem
+    c0, _, c2 = _quadratic_fit(r, window, span)
+    t_vertex = (start + r + 0.5) * dt
+    # the time on the bed around the vertex, its ends fitted in the same way
+    idx = jnp.arange(n)
+    before = jnp.max(jnp.where((idx < i) & (frozen_b >= 0.0), idx, -1))  # last sample off it
+    after = jnp.min(jnp.where((idx > i) & (frozen_b >= 0.0), idx, n))  # first one off it again
+
+    def crossing(j):
+        """Where the fit vanishes near samples j, j + 1 (b_j >= 0 > b_{j+1} or the reverse), in
+        steps from t = dt / 2; between the samples linearly where the window does not fit."""
+        j = jnp.clip(j, 0, n - 2)
+        drop = frozen_b[j] - frozen_b[j + 1]
+        linear = j + frozen_b[j] / jnp.where(drop != 0.0, drop, 1.0)
+        at = jnp.clip(j - half, 0, max(n - q, 0))
+        near = jax.lax.dynamic_slice(b, (at,), (min(q, n),))
+        still = jax.lax.stop_gradient(near)
+        r = linear - at
+        chord = jax.grad(value)(r, still)
+        chord = jnp.where(chord != 0.0, chord, 1.0)
+        for _ in range(iterations):
+            r = jnp.clip(r - value(r, still) / chord, half - 2.0, half + 2.0)
+        r = jax.lax.stop_gradient(r)
+        rate = jax.grad(value)(r, still)
+        good = ((j >= half) & (j + 1 + half <= n - 1) & (rate != 0.0)
+                & (jnp.abs(value(r, still)) <= 1e-6 * jnp.abs(rate)))
+        r = r - value(r, near) / jnp.where(good, rate, 1.0)
+        return jnp.where(good, at + r, linear)
+
+    def middle(_):
+        enter = jnp.where(before >= 0, crossing(before), -0.5)  # on the bed from t = 0
+        leave = jnp.where(after < n, crossing(after - 1), n - 0.5)
+        return (0.5 * (enter + leave) + 0.5) * dt
+    # its fits only where the fit reaches below 0 (a select under vmap, a branch otherwise)
+    t_middle = jax.lax.cond(jax.lax.stop_gradient(c0) < 0.0, middle, lambda _: t_vertex, None)
+    # the fit's half-width below 0, in steps (safe_sqrt: finite derivatives off the bed)
+    width = span * safe_sqrt(jnp.maximum(-c0, 0.0) / jnp.where(c2 > 0.0, c2, 1.0))
+    x = jnp.clip(2.0 * width / span - 1.0, 0.0, 1.0)
+    blend = x * x * (3.0 - 2.0 * x)
+    t_c = (1.0 - blend) * t_vertex + blend * jnp.where(blend > 0.0, t_middle, t_vertex)
+    found = (t_c, jnp.maximum(c0, 0.0))
+    if not callable(fallback):
+        return tuple(jnp.where(ok, a, f) for a, f in zip(found, fallback, strict=True))
+    # the fallback computed only where it is taken (a select under vmap, a branch otherwise)
+    return jax.lax.cond(ok, lambda: found, lambda: tuple(
+        jnp.asarray(v, dtype) for v in fallback()))
 
 
 def _bed_contact_middle(t, b):

@@ -23,7 +23,9 @@ class Solution:
     the projection scheme, tracked by the moving-interface scheme, eq. 16 for the exact one);
     t_stop: the time the whole layer comes to rest for good, located by a dense output near its
     step [s], +inf if it has not stopped by the end; t_c, b_min: time [s] and value [m] of the
-    lowest interface (on the bed, b_min = 0 and t_c the middle of the first time there);
+    lowest interface (on the bed, b_min = 0 and t_c the middle of the time there; for the
+    projection scheme, from the momentum balance of every step where the source is constant in
+    depth: :func:`~jaxflow.observables.lowest_of_balance`);
     Z: cell centres [m], shape (nz,); snapshot_times [s], shape
     (K,); U: velocity profiles at snapshot_times [m/s], shape (K, nz), linearly interpolated between
     steps; snapshot_b: interface position at snapshot_times [m], shape (K,), as b(t) recorded at

@@ -95,8 +95,9 @@ def stopping_bound(scene):
 
 #: Named accuracy presets, from the measured speed/accuracy front of docs/speed_accuracy.md
 #: (theta = 22 deg, nu = 5e-5: rms error of b over [0, 0.9 t_stop], relative error of t_stop,
-#: wall time on 2 CPU cores): fast 1.7e-4 m, 3.6e-4, 0.7 ms (quick calibrations); default
-#: 4.8e-6 m, 3.6e-5, 11 ms; fine 6.5e-7 m, 2.3e-6, 0.39 s (final figures). Implicit steps
+#: wall time on 2 CPU cores): fast 1.7e-4 m, 4.4e-4, 0.7 ms (quick calibrations); default
+#: 4.8e-6 m, 3.9e-5, 11 ms; fine 6.5e-7 m, 3.1e-6, 0.39 s (final figures; the t_stop errors are
+#: those of the stop's fit, docs/speed.md). Implicit steps
 #: dominate at none of these targets (the report says where they come close), so no preset uses
 #: them. default keeps b at every step (b every 10 steps costs 40% less for 6.4e-6 m).
 PRESETS = {
@@ -138,8 +139,10 @@ class Plan:
     evaluation may take, and each run costs what its own viscosity needs: the calibration's
     plans, made at the corner of the parameter box).
 
-    track_lowest: the projection scheme reconstructs b at every step to find the lowest
-    interface (t_c, b_min), whatever ``record_every`` (which then only thins the output); False
+    track_lowest: the projection scheme finds the lowest interface (t_c, b_min) from every step,
+    whatever ``record_every`` (which then only thins the output): from the momentum balance
+    (:func:`~jaxflow.observables.lowest_of_balance`) where the source is constant in depth, from
+    b reconstructed at every step otherwise; False
     (the calibration's plans, which do not observe it) reconstructs b only where it is recorded
     or observed, and t_c, b_min come from the records.
 

@@ -11,37 +11,49 @@ import numpy as np
 import pytest
 
 import jaxflow as jf
-from jaxflow.observables import dense_crossing, locate_crossing
+from jaxflow.convergence import fitted_order
+from jaxflow.observables import dense_crossing, locate_crossing, smooth_crossing
 
 NU = 5e-5  # m^2/s
 POINTS = 41
 
 
-def stop_derivative_error(nz, t_end=1.0):
-    """rms of (AD - reference) / mean |reference| of d t_stop / d nu over nu +-5%, on a fixed
-    grid; the reference is the derivative of a quartic fitted to the 41 values."""
+def derivative_errors(nz, of_solution=lambda sol: (sol.t_stop,), t_end=1.0):
+    """rms of (AD - reference) / mean |reference| of the derivatives of ``of_solution`` (a tuple
+    of values) with respect to nu over nu +-5%, on a fixed grid; each reference is the
+    derivative of a quartic fitted to its 41 values."""
     scene = jf.Scene.from_degrees(22.0)
 
     def of(nu):
         return scene.replace(rheology=jf.ConstantViscosity(nu))
     plan = jf.plan(of(1.05 * NU), nz=nz, t_end=t_end)
     nus = NU * (1.0 + np.linspace(-0.05, 0.05, POINTS))
-    v, g = map(np.asarray, jax.jit(jax.vmap(jax.value_and_grad(
-        lambda nu: jf.simulate(of(nu), plan=plan).t_stop)))(jnp.asarray(nus)))
+
+    def values(nu):
+        return jnp.stack(of_solution(jf.simulate(of(nu), plan=plan)))
+    v, g = map(np.asarray, jax.jit(jax.vmap(lambda nu: (values(nu), jax.jacfwd(values)(nu))))(
+        jnp.asarray(nus)))
     x = (nus - NU) / (0.05 * NU)
-    c = np.polyfit(x, v, 4)
-    ref = np.polyval(np.polyder(c), x) / (0.05 * NU)
-    return float(np.sqrt(np.mean(((g - ref) / np.mean(np.abs(ref))) ** 2)))
+    errors = []
+    for vj, gj in zip(v.T, g.T, strict=True):
+        ref = np.polyval(np.polyder(np.polyfit(x, vj, 4)), x) / (0.05 * NU)
+        errors.append(float(np.sqrt(np.mean(((gj - ref) / np.mean(np.abs(ref))) ** 2))))
+    return errors
+
+
+def stop_derivative_error(nz):
+    return derivative_errors(nz)[0]
 
 
 def test_the_stopping_time_derivative_converges():
-    errors = [stop_derivative_error(nz) for nz in (50, 100, 200)]
-    # Measured 0.13%, 0.087%, 0.051% (linear interpolation inside the step gave 3-5% at every
-    # nz, cycling with the stop's position in its step). The bound is the issue's 0.5% at
-    # nz = 200, here asked of nz = 50 already; each refinement must lower the error by 10% at
-    # least, so a derivative error that stops decreasing with the grid fails.
+    sizes = (50, 100, 200)
+    errors = [stop_derivative_error(nz) for nz in sizes]
+    # Measured 0.099%, 0.033%, 0.011%, fitted order 1.6 (the cubic through the last four maxima
+    # gave 0.13%, 0.087%, 0.051%, order 0.6; linear interpolation inside the step 3-5% at every
+    # nz). The bound is the issue's 0.5% at nz = 200, here asked of nz = 50 already, and the
+    # issue's fitted order >= 1: a derivative error that stops decreasing with the grid fails.
     assert errors[0] < 5e-3
-    assert errors[1] < 0.9 * errors[0] and errors[2] < 0.9 * errors[1], errors
+    assert fitted_order(sizes, errors) >= 1.0, errors
 
 
 def test_dense_crossing_is_exact_for_a_cubic_and_continuous_across_steps():
@@ -58,10 +70,43 @@ def test_dense_crossing_is_exact_for_a_cubic_and_continuous_across_steps():
         float(locate_crossing(0.0, 1.0, 0.2, -0.2)), abs=1e-15)
 
 
+def test_smooth_crossing_is_exact_for_a_quadratic_and_continuous_across_steps():
+    span, dt = 16, 0.01
+    q = span + 4  # moving samples, as the projection scheme keeps them
+
+    def located(f, tau, off=0.0):  # the stop of samples f(t - tau) at t = k dt, f falling
+        n = int(np.floor(tau / dt))  # through 0 at 0; the last moving sample at n dt <= tau
+        samples = jnp.asarray(f(np.arange(n - q + 1, n + 2) * dt - tau))
+        dense = float(dense_crossing(n * dt, dt, samples[-5:]))
+        # the fit starts from the cubic's root (``off`` steps away from it here)
+        return float(smooth_crossing(n * dt, dt, samples, span, fallback=dense + off * dt)), dense
+    # a quadratic is its own weighted least-squares fit: the root to round-off, from a start
+    # a third of a step away
+    assert located(lambda x: -x * (1.0 + 2.0 * x), 0.5033, off=0.3)[0] == pytest.approx(
+        0.5033, abs=1e-14)
+
+    # A falling function that is no polynomial, its root passing a sample time (0.5): the
+    # cubic's stencil moves by one sample and its estimate jumps by 2.6e-5 steps (measured);
+    # the fit's samples carry the same weights on both sides, except the one at the stop's own
+    # step, whose weight (4 x (1 + x))^2 at x = -bias / span is 6e-6 here (the fit's bias,
+    # 0.0095 steps): measured 2.2e-7 steps. Bound: 1e-6 steps, a twenty-fifth of the cubic's.
+    def f(x):
+        return -x * (1.0 + 0.8 * np.sin(2.0 * x) + 0.3 * x)
+    eps = 1e-9
+    before, after = located(f, 0.5 - eps), located(f, 0.5 + eps)
+    smooth_jump = (after[0] - before[0] - 2 * eps) / dt
+    dense_jump = (after[1] - before[1] - 2 * eps) / dt
+    assert abs(smooth_jump) < 1e-6 < abs(dense_jump)
+    # without its samples (valid False), the fallback
+    samples = jnp.asarray(f(np.arange(-q + 1, 2) * dt - 0.005))
+    assert float(smooth_crossing(0.0, dt, samples, span, fallback=-1.0, valid=False)) == -1.0
+
+
 def test_the_lowest_interface_moves_on_continuously_when_it_reaches_the_bed():
-    # 24 deg, nz = 100: b_min reaches the bed at nu ~ 6.41e-5. Before, t_c jumped there from the
+    # 24 deg, nz = 100: b_min reaches the bed at nu ~ 6.39e-5. Once, t_c jumped there from the
     # vertex (0.301 s) to the first sample on the bed (0.251 s) and then moved in whole steps
-    # (derivative 0); it is now the middle of the time on the bed, located continuously.
+    # (derivative 0); it is now the middle of the time on the bed, located continuously
+    # (observables.lowest_of_balance: the momentum interface goes on below 0 on the bed).
     def of(nu):
         return jf.Scene.from_degrees(24.0, rheology=jf.ConstantViscosity(nu))
     plan = jf.plan(of(7e-5), nz=100)
@@ -76,14 +121,31 @@ def test_the_lowest_interface_moves_on_continuously_when_it_reaches_the_bed():
     assert bed.any() and (~bed).any() and np.all(np.diff(bed.astype(int)) >= 0)
     steps = np.abs(np.diff(t_c))
     # no jump: the step across the threshold is no larger than 2x the largest step on the bed
-    # side (measured 1.2 ms against 0.86 ms; the old jump was 50 ms)
+    # side (measured 1.3 ms against 0.97 ms; the old jump was 50 ms)
     assert steps.max() <= 2.0 * steps[bed[1:] & bed[:-1]].max()
     # on the bed the derivative is the slope of the values (central differences of the series,
-    # step 2e-7: measured within 4%; 10% allows for the curvature over the step)
+    # step 2e-7: measured within 5%; 10% allows for the curvature over the step)
     inner = np.flatnonzero(bed[1:-1] & bed[:-2]) + 1
     central = (t_c[inner + 1] - t_c[inner - 1]) / (nus[inner + 1] - nus[inner - 1])
     np.testing.assert_allclose(g[inner], central, rtol=0.1)
     assert np.all(g[inner] > 1e3)  # s per m^2/s: the bed time moves, it is not stuck at a sample
+
+
+def test_the_lowest_interface_from_the_momentum_balance_has_a_closer_derivative():
+    # d b_min/d nu at 22 deg, nz = 200: from the momentum interface of every step (what a
+    # Solution reports) against the same runs' reconstructed b (observables.lowest_interface of
+    # the records, every step here). Measured over these 41 points: 3.1% against 12.7% (at
+    # nz = 100, 3.7% against 7.8%); over 61 points (docs/derivatives.md) 3.1% against 12.9% at
+    # nz = 200 and 1.6% against 13.0% at 400, so neither converges with the grid (the momentum
+    # interface steps by about 0.01 cell at each cell face the interface crosses, and the
+    # lowest interface lingers near one). The bound asks for at least a halving.
+    from jaxflow.observables import lowest_interface
+
+    def both(sol):
+        assert sol.plan.record_every == 1
+        return sol.b_min, lowest_interface(sol.t, sol.b)[1]
+    momentum, reconstructed = derivative_errors(200, both)
+    assert momentum < 0.5 * reconstructed, (momentum, reconstructed)
 
 
 def windowed_b_derivative_error(nz, cells=3.0, method="momentum", points=97):

@@ -84,6 +84,49 @@ def test_lowest_interface_at_the_start_is_the_first_sample():
     assert float(t_c) == 0.0 and float(b_min) == 0.005
 
 
+@jax.jit
+def balance_lowest(b):
+    """observables.lowest_of_balance of samples b_k at t_k = (k + 1/2) DT, span 16, with a
+    fallback (-1, -1) that shows when it is taken."""
+    return observables.lowest_of_balance(b, DT, 16, fallback=(-1.0, -1.0))
+
+
+DT = 1e-3
+T = (np.arange(400) + 0.5) * DT
+
+
+@pytest.mark.parametrize("vertex", [0.1503, 0.2, 0.24171])
+def test_the_balance_lowest_is_exact_for_a_parabola_off_and_on_the_bed(vertex):
+    # The weighted least-squares quadratic through samples of a quadratic is that quadratic: its
+    # vertex and value to round-off (1e-12 s, 1e-15 m: the normal equations of 39 samples in
+    # float64). On the bed (a dip to -1e-3 m, 2 x 58 steps below 0, longer than 2 span) t_c is
+    # the middle of the time below 0, whose ends the fits place on the parabola's roots: the
+    # vertex again, since a parabola is symmetric.
+    t_c, b_min = balance_lowest(jnp.asarray(0.004 + 0.3 * (T - vertex) ** 2))
+    assert float(t_c) == pytest.approx(vertex, abs=1e-12)
+    assert float(b_min) == pytest.approx(0.004, abs=1e-15)
+    t_c, b_min = balance_lowest(jnp.asarray(-0.001 + 0.3 * (T - vertex) ** 2))
+    assert float(t_c) == pytest.approx(vertex, abs=1e-12) and float(b_min) == 0.0
+
+
+def test_the_balance_lowest_moves_continuously_onto_the_bed():
+    # An asymmetric dip (a cubic term) lowered through b = 0: t_c goes from the vertex to the
+    # middle of the time on the bed through the blend (between half-widths of span / 2 and span
+    # below 0), with no step larger than 0.02 dt per 1e-6 m of depth (measured 0.004 dt). A
+    # switch from the vertex to the middle without the blend would jump by the cubic's
+    # asymmetry: 0.05 dt at a half-width of span / 2, 0.21 dt at span. A fallback would give -1.
+    depths = np.linspace(-2e-5, 2e-4, 221)  # of the dip below b = 0, in m
+    curves = -depths[:, None] + 0.3 * (T - 0.2) ** 2 + 0.5 * (T - 0.2) ** 3
+    t_c, b_min = map(np.asarray, jax.vmap(balance_lowest)(jnp.asarray(curves)))
+    assert np.all(t_c > 0.0) and b_min[0] > 0.0 and b_min[-1] == 0.0
+    assert np.max(np.abs(np.diff(t_c))) <= 0.02 * DT
+
+
+def test_the_balance_lowest_falls_back_where_its_window_does_not_fit():
+    # lowest at the first sample: the window of span + 3 steps on each side does not fit
+    assert tuple(map(float, balance_lowest(jnp.asarray(0.005 + T)))) == (-1.0, -1.0)
+
+
 def test_locate_crossing_is_linear_interpolation():
     assert float(observables.locate_crossing(1.0, 0.5, 3.0, -1.0)) == pytest.approx(1.375)
 

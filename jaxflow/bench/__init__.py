@@ -76,7 +76,7 @@ def compile_c(workdir):
     D = ctypes.POINTER(ctypes.c_double)
     handle.projection_run.restype = ctypes.c_int
     handle.projection_run.argtypes = [D, D, ctypes.c_int, ctypes.c_int, *[ctypes.c_double] * 5,
-                                      D, ctypes.c_double, D]
+                                      D, ctypes.c_double, D, ctypes.c_int, D, D]
     return handle, f"{cc} {' '.join(C_FLAGS)}"
 
 
@@ -98,9 +98,12 @@ def run_c(handle, scene, plan):
     b = np.empty(plan.n_steps + 1)
     t_stop = ctypes.c_double()
     D = ctypes.POINTER(ctypes.c_double)
+    span = projection.stop_span(plan)
+    ring, window = np.zeros(span + 4), np.zeros(span + 4)
     n = handle.projection_run(U.ctypes.data_as(D), work.ctypes.data_as(D), plan.nz, plan.n_steps,
                               plan.dt, float(scene.h), nu, S, C0, b.ctypes.data_as(D),
-                              float(scene.b0), ctypes.byref(t_stop))
+                              float(scene.b0), ctypes.byref(t_stop), span,
+                              ring.ctypes.data_as(D), window.ctypes.data_as(D))
     return b[:n + 1], t_stop.value
 
 
@@ -129,14 +132,16 @@ def run_numpy(scene, plan):
         b.append(min(max(bb, floor, 0.0), h))
         m1 = V.max()
         if m0 > 0.0 and m1 <= 0.0:
-            return np.array(b), extrapolated_stop(n, dt, maxima, m1)
+            return np.array(b), extrapolated_stop(n, dt, maxima, m1, projection.stop_span(plan))
     return np.array(b), math.inf
 
 
-def extrapolated_stop(n, dt, maxima, last):
-    """The stop as the projection scheme places it (:func:`jaxflow.observables.dense_crossing`):
-    the root of the cubic through max U of steps n-3..n (at s = -3..0), by Newton's method from
-    the linear estimate between max U^n and ``last``, the step's pre-projection maximum."""
+def extrapolated_stop(n, dt, maxima, last, span):
+    """The stop as the projection scheme places it: the root of the cubic through max U of steps
+    n-3..n (at s = -3..0) by Newton's method from the linear estimate between max U^n and
+    ``last``, the step's pre-projection maximum (:func:`jaxflow.observables.dense_crossing`),
+    refined, once span + 4 moving samples exist, by the root of the kernel-weighted quadratic
+    through them (:func:`jaxflow.observables.smooth_crossing`)."""
     linear = maxima[-1] / (maxima[-1] - last)
     if n < 3:
         return (n + linear) * dt
@@ -150,9 +155,32 @@ def extrapolated_stop(n, dt, maxima, last):
     for _ in range(8):
         slope = (p(s + eps) - p(s - eps)) / (2.0 * eps)
         if not slope < 0.0:
-            return (n + linear) * dt
+            s = linear
+            break
         s = min(max(s - p(s) / slope, 0.0), 2.0)
-    return (n + s) * dt
+    q = span + 4
+    if n < q - 1:
+        return (n + s) * dt
+    samples = np.asarray(maxima[-q:])
+    nodes = np.arange(1 - q, 1, dtype=float)
+
+    def fit(r):  # c0, the weighted fit's value at s = r
+        x = (nodes - r) / span
+        w = np.where((x > -1.0) & (x < 0.0), (4.0 * x * (1.0 + x)) ** 2, 0.0)
+        A = np.stack([np.ones_like(x), x, x * x], axis=1)
+        return np.linalg.solve(A.T @ (A * w[:, None]), (A * w[:, None]).T @ samples)[0]
+
+    def slope(r, eps=1e-5):
+        return (fit(r + eps) - fit(r - eps)) / (2.0 * eps)
+    r = min(max(s, -2.0), 2.0)  # the chord method from the cubic's root
+    d = slope(r)
+    chord = d if d < 0.0 else -1.0
+    for _ in range(4):
+        r = min(max(r - fit(r) / chord, -2.0), 2.0)
+    d = slope(r)
+    if not (d < 0.0 and abs(fit(r)) <= math.sqrt(np.finfo(float).eps) * np.max(np.abs(samples))):
+        return (n + s) * dt
+    return (n + r - fit(r) / d) * dt  # the last Newton step, as there
 
 
 # -- the benchmarks -------------------------------------------------------------------------------

@@ -20,11 +20,15 @@ at the bed) and U_{nz+1} = U_nz (free surface, the top flux vanishes), a step is
 Both are written as a map U^n -> V^n with U^{n+1} = max(V^n, 0): V is U^{n+1/2} for the explicit
 step and, for the implicit one, U^{n+1} where it is positive and min(f, 0) elsewhere, so that in
 both cases max_j V^n <= 0 exactly when the layer is at rest after the step. The stop is the last
-step with max U^n > 0 >= max V^n after which the layer stays at rest, located near the step by
-extrapolating the cubic through max U of the last four moving profiles to its root
-(:func:`jaxflow.observables.dense_crossing`, whose derivative converges where linear
-interpolation's did not; t_stop = 0 when no cell centre lies in the initial flowing layer, which is
-then thinner than half a cell); a layer that starts again (S turning negative) resets it.
+step with max U^n > 0 >= max V^n after which the layer stays at rest, located near the step as
+the root of a quadratic fitted to max U of the moving profiles over the last :func:`stop_span`
+steps with weights that move with the root (:func:`jaxflow.observables.smooth_crossing`: no jump
+as the stop passes from one step to the next, so that d t_stop/d nu converges with the grid, with
+a fitted order of about 1.4); the profiles' maxima ride along in the carry and the fit runs once,
+after the scan. Before that many moving profiles exist, the root of the cubic through the last
+four (:func:`jaxflow.observables.dense_crossing`). t_stop = 0 when no cell centre lies in the
+initial flowing layer, which is then thinner than half a cell; a layer that starts again (S
+turning negative) resets it.
 
 Sources: S(t, Z) comes from the scene (:mod:`jaxflow.sources`): a constant is prepared once, a
 depth profile once per run, a time-dependent source is evaluated at every step. Where S < 0 the
@@ -49,7 +53,11 @@ depth-dependent C0 (mu(I), side walls), each observed profile's C0 is taken at i
 the fixed point of C0 -> C0(b(C0)) by OWN_INTERFACE_ITERATIONS substitutions from the interface at
 the end of the previous block of steps, and an observation at a time between two steps is that of
 the profile interpolated to it (:class:`jaxflow.observables.AtTimes`), formed in the block that
-holds the second step or, stored, at the end.
+holds the second step or, stored, at the end. The lowest interface (t_c, b_min) comes from the
+momentum balance of every step instead, where the source is constant in depth: b_k = h + (M^{k+1}
+- M^k) / (S dt), M the sum of U dZ, exact for this scheme and smooth through the bed contact
+(:func:`jaxflow.observables.lowest_of_balance`, fitted over :func:`stop_span` steps once after
+the scan).
 
 The driver: the steps are grouped in blocks of ``plan.block`` steps, a ``lax.scan`` over blocks of
 a ``lax.scan`` over steps. A block where an observable is needed within it (b recorded inside the
@@ -92,8 +100,10 @@ from jaxflow.observables import (
     Block,
     dense_crossing,
     lowest_interface,
+    lowest_of_balance,
     requests,
     resolved_curvature,
+    smooth_crossing,
 )
 from jaxflow.solution import Solution
 from jaxflow.timegrid import (
@@ -107,12 +117,24 @@ from jaxflow.timegrid import (
 )
 
 STEPPINGS = ("explicit", "implicit")
-STOP_SAMPLES = 4  # moving profiles whose max U extrapolates to the stop (dense_crossing)
+# The stop is placed by a fit of max U over the last stop_span(plan) steps (smooth_crossing):
+# STOP_SPAN nz / courant steps, 0.16 nz at courant 0.9 (a time 0.072 h^2 / (nu_max nz) that shrinks
+# with the cell), at least MIN_STOP_SPAN. Measured at 22 deg, nu = 5e-5, nz = 50-400
+# (docs/accuracy.md): d t_stop/d nu falls with order 1.4 from 0.09% rms; four times that span
+# gives a fourth of the error (order 1.3) but moves t_stop by 2.8e-4 s on the "fast" preset (the
+# fit's bias; at this span 6e-5 s, a fifth of that preset's own error of 2.8e-4 s)
+STOP_SPAN = 0.144
+MIN_STOP_SPAN = 8
 # substitutions C0 <- curvature(b(C0)) of a depth-dependent C0 (mu(I), side walls); each shrinks
 # C0's error by about (Z - b) / (4 (h - b)), the interface's distance to its cell over four layer
 # depths (mu(I): C0 ~ 1/sqrt(h - b), b = Z - sqrt(2 U / C0)), so three leave round-off where the
 # layer is more than a few cells thick
 OWN_INTERFACE_ITERATIONS = 3
+
+
+def stop_span(plan):
+    """Steps of max U that the stop's fit spans (:func:`jaxflow.observables.smooth_crossing`)."""
+    return max(MIN_STOP_SPAN, round(STOP_SPAN * plan.nz / plan.courant))
 
 
 def refusal(scene):
@@ -325,7 +347,7 @@ def solve_jvp(scene, tangents, plan):
 
 def _block_steps(step, K, forward):
     """The K steps of a block, (U -> (U after the block, the K profiles before the projection))
-    and (U, max U of the last STOP_SAMPLES profiles -> the same after the block), as functions of
+    and (U, max U of the last n_tops profiles -> the same after the block), as functions of
     rows (:func:`~jaxflow._pytree.derivative_rows`) on a forward plan; a reverse plan keeps the
     plain functions, which reverse mode can transpose."""
     def advance(X, n, scene, aux, tangents):
@@ -338,11 +360,12 @@ def _block_steps(step, K, forward):
         return X_end, jnp.moveaxis(V, 1, 0)
 
     def quiet(values, i, scene, aux, tangents):
-        def one(carry, k):
-            X, tops = carry
+        def one(X, k):
             X = advance(X, i * K + k, scene, aux, tangents)[0]
-            return (X, jnp.concatenate([tops[:, 1:], X[:, -1:]], axis=1)), None
-        return jax.lax.scan(one, values, jnp.arange(K, dtype=values[0].dtype))[0]
+            return X, X[:, -1]
+        X, tops = values
+        X, last = jax.lax.scan(one, X, jnp.arange(K, dtype=X.dtype))
+        return X, jnp.concatenate([tops, last.T], axis=1)[:, -tops.shape[1]:]
 
     if forward:
         return derivative_rows(full), derivative_rows(quiet)
@@ -353,7 +376,7 @@ def _block_steps(step, K, forward):
     return plain(full), plain(quiet)
 
 
-def _while_blocks(block, done, held, carry, n_blocks, per_block, dtype):
+def _while_blocks(block, done, held, carry, n_blocks, shape, dtype):
     """The blocks in a ``lax.while_loop`` that ends at the stop or the end (``plan.adjoint =
     "forward"``): no iteration at all past them, where the scan of the default driver still
     visits every planned block to skip it. Forward mode differentiates through it; reverse mode
@@ -365,10 +388,10 @@ def _while_blocks(block, done, held, carry, n_blocks, per_block, dtype):
         return carry, rec.at[i].set(b)
 
     carry, rec = jax.lax.while_loop(lambda c: ~done(c[0][0]), body,
-                                    (carry, jnp.zeros((n_blocks, per_block), dtype)))
-    (_, state, i), bufs = carry
+                                    (carry, jnp.zeros((n_blocks, *shape), dtype)))
+    (U, state, i), bufs = carry
     ran = jnp.arange(n_blocks) < i
-    return (state, bufs), jnp.where(ran[:, None], rec, held(state))
+    return (state, bufs), jnp.where(ran[:, None, None], rec, held(U, state))
 
 
 def _needed_steps(times, dt, n_last):
@@ -381,8 +404,16 @@ def _run(scene, plan):
     dtype = jnp.dtype(plan.dtype)
     scene = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), scene)
     nz, every, K = plan.nz, plan.record_every, plan.block
+    span = stop_span(plan)
+    n_tops = span + 4  # the moving samples of max U the stop's fit needs (r in [-2, 2] steps)
     n_blocks = plan.n_steps // K
     per_block = K if plan.track_lowest else K // every  # b values a block hands out
+    # the lowest interface from the momentum balance of every step (a source constant in depth):
+    # M / h of every step handed out as a second row next to b, the interface formed once after
+    # the scan (a few operations per block cost more than their arithmetic); from b of every
+    # step otherwise
+    balance = plan.track_lowest and not scene.source.depth_dependent
+    lanes = 2 if balance else 1
     interface = BATCHED_INTERFACES[plan.interface]
     steps, quiet_steps = _block_steps(
         implicit_step if plan.stepping == "implicit" else explicit_step, K,
@@ -457,21 +488,25 @@ def _run(scene, plan):
     def observe(state, V, i, positions, holds, U_start):
         """The block's stop, b records and observations, from its K profiles V before the
         projection (the profile after step k is max(V[k], 0)) and the profile it started from."""
-        m_last, t_stop, b_prev = state
+        m_last, t_stop, b_prev, fit_window, n_stop = state
         dt = aux.dt
         m1 = jnp.max(jax.lax.stop_gradient(V), axis=1)  # to find the stop
         m_before = jnp.concatenate([m_last[-1:], jnp.maximum(m1[:-1], 0.0)])
         stops = (m_before > 0.0) & (m1 <= 0.0)
         k = K - 1 - jnp.argmax(stops[::-1])  # the last one: the layer may start again (S < 0)
-        # max U (the top cell: U increases with Z) of the STOP_SAMPLES profiles up to the stop's
-        # step and of that step's profile before the projection: the stop's dense output
-        # (observables.dense_crossing)
+        # max U (the top cell: U increases with Z) of the n_tops profiles up to the stop's step
+        # and of that step's profile before the projection: the stop's dense output, first from
+        # the last four (observables.dense_crossing), refined at the end of the run from all
+        # (observables.smooth_crossing)
         tops = jnp.concatenate([m_last, V[:, -1]])
         n = i * K + k  # the step from the last moving profile U^n
-        window = jax.lax.dynamic_slice(tops, (k,), (STOP_SAMPLES + 1,))
-        crossing = dense_crossing(n * dt, dt, window, valid=n >= STOP_SAMPLES - 1)
+        window = jax.lax.dynamic_slice(tops, (k,), (n_tops + 1,))
+        crossing = dense_crossing(n * dt, dt, window[-5:], valid=n >= 3)
         at_rest = m1[-1] <= 0.0
-        t_stop = jnp.where(at_rest, jnp.where(jnp.any(stops), crossing, t_stop), jnp.inf)
+        stopped = at_rest & jnp.any(stops)
+        t_stop = jnp.where(stopped, crossing, jnp.where(at_rest, t_stop, jnp.inf))
+        fit_window = jnp.where(stopped, window, fit_window)
+        n_stop = jnp.where(stopped, n, n_stop)
         U = jnp.maximum(V, 0.0)
         times = (i * K + jnp.arange(1, K + 1, dtype=dtype)) * dt
         guess = curvature(b_prev, times)  # C0 at the previous block's interface (settle refines)
@@ -479,10 +514,12 @@ def _run(scene, plan):
         if plan.track_lowest:  # b at every step: the lowest interface whatever the cadence
             own = settle(U, guess, times)
             b_out = b_all = locate(U, own)
+            lows = jnp.mean(U, axis=1) if balance else None  # M / h after each step
         else:
             rec = slice(every - 1, None, every)
             C0 = guess[rec] if every == K else settle(U[rec], guess[rec], times[rec])
             b_out = locate(U[rec], C0)
+            lows = None
 
         def formed(U):  # the observations formed in the block, at their positions in it
             out = []
@@ -513,15 +550,18 @@ def _run(scene, plan):
         # a stored observation keeps its rows and their first-guess C0, settled at the end
         values = tuple((U[pos], guess[pos]) if keep else next(inside)
                        for pos, keep in zip(positions, stored, strict=True))
-        return (jnp.maximum(tops[-STOP_SAMPLES:], 0.0), t_stop, b_out[-1]), (b_out, values)
+        rows = b_out[None] if lows is None else jnp.stack([b_out, lows])
+        return ((jnp.maximum(tops[-n_tops:], 0.0), t_stop, b_out[-1], fit_window, n_stop),
+                (rows, values))
 
     def observe_end(state, U_end, tops, i):
         """:func:`observe` for a block without a stop or an observation inside it: b at its end
-        (``tops``: max U of its last STOP_SAMPLES profiles)."""
-        _, t_stop, b_prev = state
+        (``tops``: max U of its last n_tops profiles)."""
+        _, t_stop, b_prev, fit_window, n_stop = state
         b = locate(U_end[None], curvature(b_prev, (((i + 1) * K) * aux.dt)[None]))
         moving = jnp.max(U_end) > 0.0
-        return (tops, jnp.where(moving, jnp.inf, t_stop), b[-1]), (b, fills(b[-1]))
+        return ((tops, jnp.where(moving, jnp.inf, t_stop), b[-1], fit_window, n_stop),
+                (b[None], fills(b[-1])))
 
     def full_block(core, positions, holds):
         U, state, i = core
@@ -531,7 +571,7 @@ def _run(scene, plan):
 
     def quiet_block(core, ends):
         """A block without an observation or the stop inside it: its last profile alone (and the
-        top cells of its last STOP_SAMPLES)."""
+        top cells of its last n_tops)."""
         _, state, i = core
         U_end, tops = ends
         state, out = observe_end(state, U_end, tops, i)
@@ -545,7 +585,7 @@ def _run(scene, plan):
         if every < K or plan.track_lowest:
             return full_block(core, positions, holds)
         U, state, i = core
-        # the top cells of the last STOP_SAMPLES profiles ride along, for the stop's dense output
+        # the top cells of the last n_tops profiles ride along, for the stop's dense output
         # should the layer stop early in the next block
         ends = jax.lax.cond(holds, lambda U, tops: (U, tops),
                             lambda U, tops: quiet_steps((U, tops), i, scene, aux), U, state[0])
@@ -554,16 +594,19 @@ def _run(scene, plan):
                             lambda core, ends: full_block(core, positions, holds),
                             quiet_block, core, ends)
 
-    def held(state):
-        """b where no block runs: h after the stop, else the last b."""
-        return jnp.where(jnp.isfinite(state[1]), scene.h, state[2])
+    def held(U, state):
+        """The rows where no block runs (U the last profile): b = h after the stop, else the
+        last b; M / h of U (second row): unchanged, so that the momentum interface is h there."""
+        b = jnp.where(jnp.isfinite(state[1]), scene.h, state[2])
+        return jnp.stack([jnp.full(per_block, b, dtype),
+                          jnp.full(per_block, jnp.mean(U), dtype)])[:lanes]
 
     def skip_block(core, positions, holds):
         """A block after the stop (S >= 0 from now on, so U = 0 stays 0 and b = h) or past the
         end this evaluation needs: nothing computed, b held."""
         U, state, i = core
-        b = held(state)
-        return (U, state, i + 1), (jnp.full(per_block, b, dtype), fills(b))
+        rows = held(U, state)
+        return (U, state, i + 1), (rows, fills(rows[0, 0]))
 
     def done(core):
         """Past the end this evaluation needs, or stopped with S >= 0 from now on."""
@@ -599,18 +642,37 @@ def _run(scene, plan):
     at_rest = (jnp.max(U0) <= 0.0) & (scene.source_at(0.0, scene.h) > 0.0)
     # entries never written are after the stop: U = 0, b = h; those at t = 0 are set at the end,
     # from the initial state (b0 exact)
-    state = (jnp.full(STOP_SAMPLES, U0[-1]), jnp.where(at_rest, 0.0, jnp.inf).astype(dtype),
-             scene.b0)
+    state = (jnp.full(n_tops, U0[-1]), jnp.where(at_rest, 0.0, jnp.inf).astype(dtype),
+             scene.b0, jnp.zeros(n_tops + 1, dtype), jnp.full((), -1.0, dtype))
     carry = ((U0, state, jnp.zeros((), dtype)), fills(scene.h))
     if plan.adjoint == "reverse":
         ((_, state, _), bufs), b = jax.lax.scan(block, carry, None, length=n_blocks)
     else:
-        (state, bufs), b = _while_blocks(block, done, held, carry, n_blocks, per_block, dtype)
+        (state, bufs), b = _while_blocks(block, done, held, carry, n_blocks, (lanes, per_block),
+                                         dtype)
+
+    def stop(state, dt):
+        """The stop refined by the fit over the window kept at the stop's step (once per run)."""
+        _, t_stop, _, window, n = state
+        return smooth_crossing(n * dt, dt, window, span, fallback=t_stop,
+                               valid=jnp.isfinite(t_stop) & (n >= n_tops - 1))
 
     dt = aux.dt
-    b = jnp.concatenate([scene.b0[None], b.reshape(-1)])  # the initial interface is exact
+    mean_U = b[:, 1].reshape(-1) if balance else None
+    b = jnp.concatenate([scene.b0[None], b[:, 0].reshape(-1)])  # the initial interface is exact
     if plan.track_lowest:  # b of every step: the lowest of them, then the records
-        t_c, b_min = lowest_interface(jnp.arange(b.shape[0], dtype=dtype) * dt, b)
+        def reconstructed():
+            return lowest_interface(jnp.arange(b.shape[0], dtype=dtype) * dt, b)
+        if balance:  # b_k = h + (M^{k+1} - M^k) / (S(t^k) dt); b of the step where S <= 0
+            h = scene.h
+            M = h * jnp.concatenate([jnp.mean(U0)[None], mean_U])
+            S = jnp.broadcast_to(_source_now(scene, aux, jnp.arange(M.shape[0] - 1) * dt),
+                                 mean_U.shape)
+            moved = jnp.clip(h + jnp.diff(M) / (jnp.where(S > 0.0, S, 1.0) * dt), -h, h)
+            lows = jnp.where(S > 0.0, moved, b[1:])
+            t_c, b_min = lowest_of_balance(lows, dt, span, fallback=reconstructed)
+        else:
+            t_c, b_min = reconstructed()
         b = b[::every]
     t = jnp.arange(plan.n_records + 1, dtype=dtype) * (dt * every)
     if not plan.track_lowest:
@@ -643,6 +705,6 @@ def _run(scene, plan):
         w = w.reshape((-1,) + (1,) * (v.ndim - 1))
         observed[r.field] = r.combine((1.0 - w) * v[:n] + w * v[n:], scene)
     return Solution.build(
-        plan, t=t, b=b, t_stop=state[1], Z=aux.Z, U=None, lowest=(t_c, b_min),
+        plan, t=t, b=b, t_stop=stop(state, dt), Z=aux.Z, U=None, lowest=(t_c, b_min),
         courant=2.0 * scene.rheology.viscosity_bound(scene) * dt / aux.dz**2, dt=dt,
         observed=observed)
