@@ -29,6 +29,18 @@ def timed(args, cache, out):
     return time.perf_counter() - start
 
 
+NOTE = (  # the persistent cache's known hazard, for users
+    'A known hazard: with jaxlib 0.10.2 on CPU, writing a program to this cache '
+    '(`executable.serialize()`) or reading one back (`deserialize_executable`) has killed the'
+    ' process now and then ("Fatal Python error: Aborted" or "Segmentation fault", with '
+    '`jax/_src/compilation_cache.py` in the traceback): one to two times per run of the test '
+    "suite (618 tests) in this project's CI and local runs, each time in another test that "
+    'passes on its own. The tests run such a test again (`tests/conftest.py`). If a command '
+    'of yours dies that way, run it again, or set JAXFLOW_CACHE_DIR=off to compile in memory '
+    'only.'
+)
+
+
 def main():
     load = os.getloadavg()[0]  # the machine may be shared: its load says how busy it was
     rows = []
@@ -49,7 +61,8 @@ def main():
         "the first run kept. Wall times include starting Python and importing JAX.", "",
         "| command | cold [s] | warm [s] | cold / warm |", "| --- | --- | --- | --- |", *rows,
         "", "`jaxflow figures` makes all nine figures (Figures 5, 10-16 and Table 1, 69 "
-        "simulations); `--only 5,13` makes some of them.", ""])
+        "simulations); `--only 5,13` makes some of them.", "",
+        NOTE, ""])
     (ROOT / "docs" / "warm_start.md").write_text(text)
 
 
