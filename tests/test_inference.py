@@ -110,6 +110,35 @@ def test_a_well_posed_twin_has_no_warnings(well_posed):
         assert abs(r["parameters"][name] - value) < 3.0 * r["uncertainty"][name]
 
 
+def test_the_grid_check_predicts_the_refit_on_a_grid_twice_as_fine(twin):
+    # the tiny twin's data come from nz = 10, so a fit at nz = 10 recovers the truth and the
+    # model at nz = 20 disagrees with the data by its own grid error: the check's one
+    # Gauss-Newton step must land where a refit at nz = 20 lands. The step's error is second
+    # order in the shift (28 sd in delta here, 2% measured); bound 5% of the shift.
+    r = calibrate(load_campaign(twin("grid_check", extra="grid_check = true")), log=quiet)
+    check = r["grid_check"]
+    assert check["nz"] == 2 * NZ
+    p = r["parameters"]
+    path = twin("grid_check_fine", nu_initial=p["nu"])  # the refit starts at the fit
+    path.write_text(path.read_text().replace("nz = 10", "nz = 20").replace(
+        "initial = 27.0", f"initial = {p['delta_deg']!r}"))
+    refit = calibrate(load_campaign(path), log=quiet)
+    assert refit["converged"]
+    for name in TRUTH:
+        moved = refit["parameters"][name] - p[name]
+        assert abs(moved) > 2.0 * r["uncertainty"][name]  # the grid matters here
+        assert check["shift"][name] == pytest.approx(moved, rel=0.05)
+        assert check["shift_in_sd"][name] == pytest.approx(
+            check["shift"][name] / r["uncertainty"][name], rel=1e-12)
+    assert any(w.startswith("at nz = 20 the best fit moves") and "the grid (nz = 10)" in w
+               for w in r["warnings"])
+
+
+def test_grid_check_must_be_a_boolean(twin):
+    with pytest.raises(ValueError, match=r"grid_check = 'yes' must be true or false"):
+        load_campaign(twin("grid_check_bad", extra='grid_check = "yes"'))
+
+
 def test_a_fit_cut_short_says_it_did_not_converge(twin):
     r = calibrate(load_campaign(twin("short", steps=2)), log=quiet)
     assert not r["converged"] and not r["uncertainty_meaningful"]

@@ -160,6 +160,10 @@ def test_readme_calibrate_commands(tmp_path, monkeypatch):
     assert record["parameters"]["nu"] == pytest.approx(5e-5, rel=0.1)
     assert record["parameters"]["delta_deg"] == pytest.approx(26.0, abs=0.5)
     assert (tmp_path / "results" / "calibration.png").exists()
+    # and its warning: at nz = 80 delta moves by more than GRID_SHIFT_LIMIT sd (3.4 measured)
+    assert record["grid_check"]["nz"] == 80
+    assert record["grid_check"]["shift_in_sd"]["delta_deg"] > 2.0
+    assert any(w.startswith("at nz = 80 the best fit moves") for w in record["warnings"])
     # reduced: the committed campaigns of the results table load, and their records exist (their
     # fits take up to a minute each; calibration/results/*.log keep those runs)
     names = results_table_campaigns()

@@ -79,6 +79,7 @@ class Campaign:
     starts: int = 1
     seed: int = 0
     interface_window: float = 0.0
+    grid_check: bool = False
 
     @property
     def names(self):
@@ -181,7 +182,8 @@ def load_campaign(path) -> Campaign:
         free.append(FreeParameter(name, initial, low, high, meta, prior))
 
     optimizer = toml.table(doc, "optimizer", "the campaign file")
-    toml.check_keys(optimizer, ("steps", "tolerance", "starts", "seed"), "[optimizer]")
+    toml.check_keys(optimizer, ("steps", "tolerance", "starts", "seed", "grid_check"),
+                    "[optimizer]")
     steps = optimizer.get("steps", 100)
     if isinstance(steps, bool) or not isinstance(steps, int) or not 0 <= steps <= 100_000:
         toml.fail("steps", f"steps = {show(steps)} must be an integer in [0, 100000]")
@@ -193,11 +195,18 @@ def load_campaign(path) -> Campaign:
     seed = optimizer.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
         toml.fail("seed", f"seed = {show(seed)} must be an integer in [0, 2^63)")
+    # after the fit, how far its best point moves on a grid twice as fine (fit.grid_check)
+    grid_check = optimizer.get("grid_check", False)
+    if not isinstance(grid_check, bool):
+        toml.fail("grid_check", f"grid_check = {show(grid_check)} must be true or false")
+    if grid_check and 2 * nz > 100_000:
+        toml.fail("grid_check", f"grid_check = true needs nz <= 50000 (it refits at 2 nz); "
+                  f"nz = {nz}")
 
     campaign = Campaign(path=str(path), dataset=dataset, rheology=rheology, scheme=scheme,
                         nz=nz, courant=courant, free=tuple(free), fixed=fixed, steps=steps,
                         tolerance=tolerance, stepping=stepping, starts=starts, seed=seed,
-                        interface_window=float(window))
+                        interface_window=float(window), grid_check=grid_check)
     _check_friction(toml, campaign)
     _check_plans(toml, campaign)
     return campaign

@@ -24,6 +24,9 @@ NEAR_BOUND = 1e-3
 # another minimum whose misfit exceeds the best by less than this fits as well (delta chi2 = 1,
 # the 68% level of one parameter)
 EQUALLY_GOOD = 1.0
+# the best fit moves by more than this many sd on a grid twice as fine ([optimizer] grid_check):
+# half an sd changes the 68% interval's coverage from 68% to 62%, one sd to 48%
+GRID_SHIFT_LIMIT = 0.5
 
 
 def diagnose(misfit, record, se, dof):
@@ -66,6 +69,14 @@ def diagnose(misfit, record, se, dof):
         out.append(f"{sum(m['count'] for m in others)} start(s) ended at {len(others)} other "
                    f"point(s) within delta chi2 < {EQUALLY_GOOD:g} of the best: the data do not "
                    "single out one point; see jaxflow profile")
+    check = record.get("grid_check")
+    moved = {n: v for n, v in ((check or {}).get("shift_in_sd") or {}).items()
+             if abs(v) > GRID_SHIFT_LIMIT}
+    if moved:
+        shown = ", ".join(f"{n} by {v:+.2g} sd" for n, v in moved.items())
+        out.append(f"at nz = {check['nz']} the best fit moves {shown}: the grid (nz = "
+                   f"{misfit.campaign.nz}), not the data, limits the estimate; refit at a finer "
+                   "nz before trusting the error bars")
     return {"warnings": out, "uncertainty_scaled": scaled,
             "uncertainty_meaningful": bool(record["converged"] and se is not None)}
 

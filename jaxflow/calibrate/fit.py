@@ -37,6 +37,7 @@ not constrain: the record says so and gives the null direction.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -384,6 +385,8 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
         "starts": distinct_minima(misfit, ends),
         "seed": campaign.seed,
     }
+    if campaign.grid_check:
+        record["grid_check"] = grid_check(campaign, p, se, economical)
     record.update(diagnose(misfit, record, se, dof))
     record["provenance"] = provenance([campaign.path, *getattr(campaign.dataset, "files", ())])
     if json_path:
@@ -391,6 +394,26 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
         if checkpoint and checkpoint.exists():
             checkpoint.unlink()
     return record
+
+
+def grid_check(campaign, p, se, economical=True):
+    """How far the best fit ``p`` moves on a grid twice as fine: {nz, shift, shift_in_sd}.
+
+    The error bars of a fit say what the data's noise allows on the fit's own grid; they do not
+    include the grid's error. One Gauss-Newton step from ``p`` on the misfit at 2 nz (its
+    residuals r and Jacobian J at ``p``: shift = -(J^T J)^-1 J^T r) estimates where the refit
+    there would land, for the cost of compiling and evaluating one Jacobian at 2 nz (four times the
+    steps on twice the cells). A shift of more than ``GRID_SHIFT_LIMIT`` sd in
+    any parameter is a warning (:mod:`~jaxflow.calibrate.diagnose`): the grid, not the data,
+    then limits the estimate. Tested against a refit at 2 nz (``tests/test_inference.py``).
+    """
+    fine = Misfit(dataclasses.replace(campaign, nz=2 * campaign.nz), economical=economical)
+    r, J = (np.asarray(a) for a in jax.jit(fine.jacobian_physical)(jnp.asarray(p)))
+    shift = -np.linalg.lstsq(J, r, rcond=None)[0]
+    names = fine.names
+    return {"nz": 2 * campaign.nz, "shift": dict(zip(names, shift.tolist(), strict=True)),
+            "shift_in_sd": (dict(zip(names, (shift / np.asarray(se)).tolist(), strict=True))
+                            if se is not None else None)}
 
 
 def _misfit_at(misfit, linearised, p, i):
