@@ -409,8 +409,11 @@ def grid_check(campaign, p, se, economical=True):
     """
     fine = Misfit(dataclasses.replace(campaign, nz=2 * campaign.nz), economical=economical)
     r, J = (np.asarray(a) for a in jax.jit(fine.jacobian_physical)(jnp.asarray(p)))
-    shift = -np.linalg.lstsq(J, r, rcond=None)[0]
     names = fine.names
+    if not (np.isfinite(r).all() and np.isfinite(J).all()):
+        raise _not_finite(fine, f"the grid check at nz = {2 * campaign.nz}", p, r, J,
+                          "the misfit" if not np.isfinite(r).all() else "its Jacobian")
+    shift = -np.linalg.lstsq(J, r, rcond=None)[0]
     return {"nz": 2 * campaign.nz, "shift": dict(zip(names, shift.tolist(), strict=True)),
             "shift_in_sd": (dict(zip(names, (shift / np.asarray(se)).tolist(), strict=True))
                             if se is not None else None)}
