@@ -58,26 +58,11 @@ steps = 40
 """
 
 
-class _NoNoise:
-    """A stand-in for numpy's generator whose draws are all 0 (the data without noise)."""
-
-    def normal(self, size=None):
-        return 0.0 if size is None else np.zeros(size)
-
-
 def make_data(out, seed):
     """The constant-nu twin with noise seed ``seed`` (None: no noise) in ``out``/constant_nu."""
     spec = dict(generate.SETS["constant_nu"])
     spec["seed"] = 0 if seed is None else seed
-    if seed is None:
-        real = generate.np.random.default_rng
-        generate.np.random.default_rng = lambda _seed: _NoNoise()
-        try:
-            generate.make("constant_nu", **spec, out=out)
-        finally:
-            generate.np.random.default_rng = real
-    else:
-        generate.make("constant_nu", **spec, out=out)
+    generate.make("constant_nu", **spec, out=out, noise=seed is not None)
     return out / "constant_nu"
 
 
