@@ -20,6 +20,7 @@ import pytest
 from jaxflow.calibrate import Misfit, calibrate, load_campaign
 from jaxflow.calibrate.campaign import MU2_GAP_DEG
 from jaxflow.calibrate.diagnose import REDUCED_CHI2_LIMIT
+from jaxflow.calibrate.fit import bounded_step
 from jaxflow.calibrate.starts import latin_hypercube
 from jaxflow.cli import main
 from jaxflow.rheology import ConstantViscosity
@@ -132,6 +133,32 @@ def test_the_grid_check_predicts_the_refit_on_a_grid_twice_as_fine(twin):
             check["shift"][name] / r["uncertainty"][name], rel=1e-12)
     assert any(w.startswith("at nz = 20 the best fit moves") and "the grid (nz = 10)" in w
                for w in r["warnings"])
+
+
+def test_the_grid_check_step_stays_in_the_box():
+    # A linear least-squares problem ||r + J s||^2 whose unconstrained minimum takes the first
+    # coordinate below its bound: the step must hold it there and be the box-constrained
+    # minimum, checked by the optimality conditions (the others' gradient 0, the held one's
+    # gradient pointing out of the box) and by brute force over a grid of the free two.
+    # Tolerances: round-off of a 12 x 3 lstsq (1e-12); the brute grid's spacing (0.005).
+    rng = np.random.default_rng(3)
+    J = rng.normal(size=(12, 3))
+    p = np.array([1.0, 0.5, 0.0])
+    low, high = np.array([1.0, -1.0, -1.0]), np.array([2.0, 1.0, 1.0])
+    r = J @ np.array([0.4, 0.1, -0.2])  # the unconstrained step is -(0.4, 0.1, -0.2)
+    shift, held = bounded_step(J, r, p, low, high)
+    assert held.tolist() == [True, False, False] and shift[0] == 0.0
+    assert np.all(p + shift >= low) and np.all(p + shift <= high)
+    gradient = 2.0 * J.T @ (r + J @ shift)
+    np.testing.assert_allclose(gradient[1:], 0.0, atol=1e-12)
+    assert gradient[0] > 0.0  # lowering s0 (out of the box) is what would still help
+    a, c = np.meshgrid(np.linspace(-1.5, 0.5, 401), np.linspace(-1.0, 1.0, 401))
+    res = r[:, None] + J[:, 1:] @ np.stack([a.ravel(), c.ravel()])
+    k = np.argmin(np.sum(res**2, axis=0))
+    assert abs(a.ravel()[k] - shift[1]) <= 0.005 and abs(c.ravel()[k] - shift[2]) <= 0.005
+    inside, none = bounded_step(J, r, p + np.array([0.5, 0.0, 0.0]), low, high)
+    np.testing.assert_allclose(inside, [-0.4, -0.1, 0.2], atol=1e-12)  # in the box: the plain step
+    assert not none.any()
 
 
 def test_grid_check_must_be_a_boolean(twin):

@@ -403,9 +403,12 @@ def grid_check(campaign, p, se, economical=True):
     include the grid's error. One Gauss-Newton step from ``p`` on the misfit at 2 nz (its
     residuals r and Jacobian J at ``p``: shift = -(J^T J)^-1 J^T r) estimates where the refit
     there would land, for the cost of compiling and evaluating one Jacobian at 2 nz (four times the
-    steps on twice the cells). A shift of more than ``GRID_SHIFT_LIMIT`` sd in
-    any parameter is a warning (:mod:`~jaxflow.calibrate.diagnose`): the grid, not the data,
-    then limits the estimate. Tested against a refit at 2 nz (``tests/test_inference.py``).
+    steps on twice the cells). The step stays in the box (:func:`bounded_step`): a parameter it
+    would take past a bound is held there and named in ``held_on_bound`` (the coupled lower
+    limit of mu2, delta + MU2_GAP_DEG, is not enforced). A shift of more than
+    ``GRID_SHIFT_LIMIT`` sd in any parameter is a warning (:mod:`~jaxflow.calibrate.diagnose`):
+    the grid, not the data, then limits the estimate. Tested against a refit at 2 nz
+    (``tests/test_inference.py``).
     """
     fine = Misfit(dataclasses.replace(campaign, nz=2 * campaign.nz), economical=economical)
     r, J = (np.asarray(a) for a in jax.jit(fine.jacobian_physical)(jnp.asarray(p)))
@@ -413,10 +416,32 @@ def grid_check(campaign, p, se, economical=True):
     if not (np.isfinite(r).all() and np.isfinite(J).all()):
         raise _not_finite(fine, f"the grid check at nz = {2 * campaign.nz}", p, r, J,
                           "the misfit" if not np.isfinite(r).all() else "its Jacobian")
-    shift = -np.linalg.lstsq(J, r, rcond=None)[0]
+    shift, held = bounded_step(J, r, np.asarray(p, float), fine.low, fine.high)
     return {"nz": 2 * campaign.nz, "shift": dict(zip(names, shift.tolist(), strict=True)),
             "shift_in_sd": (dict(zip(names, (shift / np.asarray(se)).tolist(), strict=True))
-                            if se is not None else None)}
+                            if se is not None else None),
+            "held_on_bound": [n for n, k in zip(names, held, strict=True) if k]}
+
+
+def bounded_step(J, r, p, low, high):
+    """(shift, held): the Gauss-Newton step -(J^T J)^-1 J^T r from ``p``, kept in the box [low,
+    high]: a parameter the step would take past a bound is held on that bound and the others are
+    solved again with it held (one pass per parameter at most), so that a fit on a bound is not
+    shifted out of the box it was fitted in."""
+    held = np.zeros(p.size, bool)
+    shift = np.zeros(p.size)
+    for _ in range(p.size):
+        free = ~held
+        if free.any():
+            rest = r + J[:, held] @ shift[held]
+            shift[free] = -np.linalg.lstsq(J[:, free], rest, rcond=None)[0]
+        target = p + shift
+        out = free & ((target < low) | (target > high))
+        if not out.any():
+            break
+        shift[out] = np.clip(target[out], low[out], high[out]) - p[out]
+        held |= out
+    return shift, held
 
 
 def _misfit_at(misfit, linearised, p, i):
