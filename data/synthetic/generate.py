@@ -3,7 +3,10 @@
     python data/synthetic/generate.py
 
 constant_nu: nu = 5e-5 m^2/s, delta = 26 deg, made by the moving-interface reference scheme
-(section 4.1, nY = 400, dt_max = 2e-5 s), independent of the projection scheme that calibrates.
+(section 4.1, nY = 1600, dt_max = 2e-5 s), independent of the projection scheme that calibrates.
+At nY = 400 (the release before) the reference's own error moved the noise-free twin's fit by
++0.45 sd in nu and -0.5 sd in delta at every nz (``docs/twin_coverage.md``); at nY = 1600 it is a
+quarter of that.
 mu_i: delta = 26 deg, mu2 = 28 deg (I0 = 0.279, d = 0.7 mm, phi = 0.62), made by the projection
 scheme at nz = 400, four times finer than the campaigns (the moving-interface scheme has no mu(I)).
 Both: theta = 19, 22, 24 deg, h = 0.02 m, b0 = 0.005 m, linear profile alpha1 = 70 1/s; Gaussian
@@ -25,7 +28,7 @@ SLOPES = (19.0, 22.0, 24.0)
 SIGMA_B, SIGMA_U, SIGMA_T = 1e-4, 0.01, 0.02
 SETS = {
     "constant_nu": dict(seed=20170412, rheology=jf.ConstantViscosity(5e-5),
-                        scheme="moving-interface", nz=400, dt_max=2e-5,
+                        scheme="moving-interface", nz=1600, dt_max=2e-5,
                         truth={"nu": 5e-5, "delta_deg": 26.0}),
     "mu_i": dict(seed=20170413, rheology=jf.MuI(mu2=math.tan(math.radians(28.0))),
                  scheme="projection", nz=400, dt_max=None,
