@@ -535,7 +535,8 @@ class WindowedInterface(Interface):
     ``half_width`` [s] (> 0; one for all times or one per time), ``points``: nodes per window
     (odd, >= 5); the window is shortened to fit in t >= 0 (at t = 0 it is b0, exact). Choose the
     width from the interface's speed: ``benchmarks/derivatives.py`` uses 1.5 and 3 cells of
-    travel, a campaign's ``interface_window = N`` uses N.
+    travel, a campaign's ``interface_window = N`` uses N (default 0: none), each window capped
+    where b turns so that its smoothing bias stays a tenth of the point's sigma.
     """
 
     half_width: float | tuple = 0.0

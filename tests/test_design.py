@@ -137,7 +137,9 @@ def test_design_ranks_and_predicts_the_fit(table1, tmp_path):
 def _only(campaign, candidate):
     import dataclasses
 
-    return dataclasses.replace(campaign, dataset=dataclasses.replace(
+    # b at the candidate's times (interface_window = 0): the model's own values, the data of the
+    # check
+    return dataclasses.replace(campaign, interface_window=0.0, dataset=dataclasses.replace(
         campaign.dataset, interface=(candidate.observation(),), velocity=(), stopping_time=()))
 
 

@@ -33,6 +33,12 @@ RHEOLOGY_ONLY = {p.name: name for name, cls in RHEOLOGIES.items() for p in cls.p
 #: 1.7e-5 or more, above the round-off of the tangents by eleven orders
 MU2_GAP_DEG = 1e-3
 MAX_WINDOW_CELLS = 50.0  # interface_window: half-width in cells of interface travel, at most
+# interface_window by default: 0, b compared at the data times. Windows of 1.5 cells of travel
+# remove the cell-crossing wiggle from the misfit's derivative and, on the dense twin series,
+# most of the grid's bias (docs/twin_coverage.md), but their widths follow the data's own speed
+# and curvature, which a sparse series does not resolve: on 4 points over 0.6 s (a design check)
+# the windows biased b by several sigma. A campaign with a dense series asks for them.
+DEFAULT_WINDOW_CELLS = 0.0
 MESSAGE = 330  # characters at most of a planning error quoted after the campaign's file and line
 
 
@@ -78,7 +84,7 @@ class Campaign:
     stepping: str = "explicit"
     starts: int = 1
     seed: int = 0
-    interface_window: float = 0.0
+    interface_window: float = DEFAULT_WINDOW_CELLS
     grid_check: bool = False
 
     @property
@@ -133,7 +139,7 @@ def load_campaign(path) -> Campaign:
     # b(t) data compared with b averaged over a time window of this many cells of interface
     # travel each side (observables.WindowedInterface); 0: b at the data times
     window = toml.number(head, "interface_window", "[campaign]", 0.0, MAX_WINDOW_CELLS,
-                         required=False, default=0.0)
+                         required=False, default=DEFAULT_WINDOW_CELLS)
 
     params = toml.table(doc, "parameters", "the campaign file")
     if not params:

@@ -108,17 +108,28 @@ def load_candidates(path):
 
 
 def _jacobian(misfit_cls, campaign, candidate, best):
-    """J_c (rows of the candidate's weighted residuals, columns the parameters) at ``best``."""
+    """J_c (rows of the candidate's weighted residuals, columns the parameters) at ``best``.
+
+    A b(t) candidate is predicted as the campaign will fit it: with its ``interface_window``,
+    whose widths follow the curve's speed and curvature, here those of the model's own b at
+    ``best`` (one evaluation with b at the times gives it)."""
     o = candidate.observation()
-    dataset = dataclasses.replace(
-        campaign.dataset, interface=(o,) if candidate.kind == "interface" else (),
-        velocity=(o,) if candidate.kind == "velocity" else (),
-        stopping_time=(o,) if candidate.kind == "stopping_time" else ())
-    try:
-        misfit = misfit_cls(dataclasses.replace(campaign, dataset=dataset))
-    except (ValueError, ArithmeticError) as err:
-        raise ValueError(f"candidate {candidate.name}: cannot be planned: "
-                         f"{' '.join(str(err).split())[:200]}") from None
+
+    def misfit_of(o, **changes):
+        dataset = dataclasses.replace(
+            campaign.dataset, interface=(o,) if candidate.kind == "interface" else (),
+            velocity=(o,) if candidate.kind == "velocity" else (),
+            stopping_time=(o,) if candidate.kind == "stopping_time" else ())
+        try:
+            return misfit_cls(dataclasses.replace(campaign, dataset=dataset, **changes))
+        except (ValueError, ArithmeticError) as err:
+            raise ValueError(f"candidate {candidate.name}: cannot be planned: "
+                             f"{' '.join(str(err).split())[:200]}") from None
+
+    if candidate.kind == "interface" and campaign.interface_window > 0.0:
+        r = np.asarray(misfit_of(o, interface_window=0.0).residuals_physical(jnp.asarray(best)))
+        o = dataclasses.replace(o, b=r * o.sigma)  # the data are zeros: r sigma is the model's b
+    misfit = misfit_of(o)
     _, J = misfit.jacobian_physical(jnp.asarray(best))
     J = np.asarray(J)
     if not np.isfinite(J).all():

@@ -366,7 +366,7 @@ def calibrate(campaign, *, json_path=None, resume=False, log=None, checkpoint_ev
     record = {
         "campaign": str(campaign.path), "dataset": campaign.dataset.name,
         "synthetic_data": campaign.dataset.synthetic, "rheology": campaign.rheology,
-        "scheme": campaign.scheme, "nz": campaign.nz,
+        "scheme": campaign.scheme, "nz": campaign.nz, "interface_window": campaign.interface_window,
         "parameters": dict(zip(names, p.tolist(), strict=True)),
         "units": {n: UNITS[n] for n in names},
         "initial": initial, "misfit": final, "steps": len(history), "converged": converged,

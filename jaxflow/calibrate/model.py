@@ -15,11 +15,12 @@ number of steps, and each evaluation takes the CFL step (30) of the parameters i
 cost follows them (an adaptive plan), for every rheology and source. A slope is simulated only as
 far as its last observation, or until the layer has stopped when a stopping time is observed; b
 is reconstructed only at the observation times, from the profiles of the two steps around each
-(``Solution.sample_b``: b interpolated between the two steps, or, where C0 depends on the
-interface, b of the profile interpolated to the time; with the campaign's ``interface_window``
-> 0, b averaged over a Hann window of that many cells of interface travel each side,
+(with the campaign's ``interface_window`` > 0, b averaged over a Hann window of that many
+cells of interface travel each side,
 :class:`~jaxflow.observables.WindowedInterface`: b of the momentum balance where S is constant,
-the reconstruction's b where S varies in time or depth), and the steps after the stop are skipped
+the reconstruction's b where S varies in time or depth; with 0, ``Solution.sample_b``: b
+interpolated between the two steps, or, where C0 depends on the interface, b of the profile
+interpolated to the time), and the steps after the stop are skipped
 (``economical=False`` runs every slope to its stopping bound, records b at every step and skips
 nothing, to measure what this saves: ``benchmarks/run_length.py``). The slopes run with
 ``adjoint="forward"`` (:class:`~jaxflow.timegrid.Plan`): a loop that ends at the stop, which every
@@ -50,6 +51,8 @@ from jaxflow.sources import OPTIONAL_TERMS, Friction
 from jaxflow.timegrid import MAX_TIME
 
 WINDOW_POINTS = 97  # nodes per window of b (interface_window): 0.1% of the derivative at nz 100-200
+HANN_VARIANCE = 1.0 / 3.0 - 2.0 / math.pi**2  # of the Hann weight cos^2(pi x / 2) on [-1, 1]
+WINDOW_BIAS = 0.1  # a window's smoothing bias at most this fraction of its point's sigma
 DEFAULTS = {"h": 0.02, "b0": 0.005, "initial_profile": "linear", "alpha1": 70.0, "alpha2": 0.1,
             "beta": 130.0, "alpha3": 545.0, "g": 9.81, "delta_deg": 26.0,
             **{p.name: p.default for cls in RHEOLOGIES.values() for p in cls.parameters},
@@ -226,8 +229,13 @@ class Misfit:
     def _window_widths(self, interface, times):
         """Half-widths [s] of the windows of b at ``times``: ``interface_window`` cells of
         interface travel at the data's own speed there (the slope of a least-squares line through
-        the nearest five points of its curve), at most a quarter of the curve's time span."""
+        the nearest five points of its curve), at most a quarter of the curve's time span, and at
+        most the width whose smoothing bias, HANN_VARIANCE w^2 |b''| / 2, is WINDOW_BIAS of the
+        point's sigma (b'' of a least-squares parabola through the nearest seven points): where b
+        turns (its minimum) the interface hardly travels and a window of N cells of travel would
+        reach across the turn and bias b by more than sigma (``docs/twin_coverage.md``)."""
         dz = float(self.inputs["h"]) / self.campaign.nz
+        cells = self.campaign.interface_window
         widths = {}
         for o in interface:
             if o.threshold:
@@ -235,10 +243,16 @@ class Misfit:
             t, b = np.asarray(o.t, float), np.asarray(o.b, float)
             cap = 0.25 * (t.max() - t.min()) if t.size > 1 else float(t.max())
             for tk in t:
-                near = np.argsort(np.abs(t - tk), kind="stable")[:5]
+                order = np.argsort(np.abs(t - tk), kind="stable")
+                near = order[:5]
                 speed = abs(np.polyfit(t[near], b[near], 1)[0]) if near.size > 1 else 0.0
-                w = cap if speed * cap <= self.campaign.interface_window * dz else (
-                    self.campaign.interface_window * dz / speed)
+                w = cap if speed * cap <= cells * dz else cells * dz / speed
+                near = order[:7]
+                if near.size >= 4 and np.ptp(t[near]) > 0.0:
+                    curvature = abs(2.0 * np.polyfit(t[near], b[near], 2)[0])
+                    if curvature > 0.0:
+                        w = min(w, math.sqrt(2.0 * WINDOW_BIAS * o.sigma
+                                             / (HANN_VARIANCE * curvature)))
                 widths[float(tk)] = min(widths.get(float(tk), np.inf), max(w, 1e-9))
         return tuple(widths[float(t)] for t in times)
 
