@@ -148,6 +148,7 @@ def test_readme_figures_command_runs_one_figure(tmp_path, monkeypatch):
 
 def test_readme_calibrate_commands(tmp_path, monkeypatch):
     from jaxflow.calibrate import load_campaign
+    from jaxflow.calibrate.diagnose import GRID_SHIFT_LIMIT
 
     # the Quick-start fit, verbatim but for --quiet (about 20 s, mostly compilation)
     quick = quick_start()[0].split("&&")[1].split()
@@ -160,10 +161,12 @@ def test_readme_calibrate_commands(tmp_path, monkeypatch):
     assert record["parameters"]["nu"] == pytest.approx(5e-5, rel=0.1)
     assert record["parameters"]["delta_deg"] == pytest.approx(26.0, abs=0.5)
     assert (tmp_path / "results" / "calibration.png").exists()
-    # and its warning: at nz = 80 delta moves by more than GRID_SHIFT_LIMIT sd (3.4 measured)
+    # and its grid check: with windows of b (its interface_window = 1.5) the fit moves
+    # by less than GRID_SHIFT_LIMIT sd at nz = 80 (0.33 sd in delta, 0.24 in nu measured; 3.4 in
+    # delta with b at the data times), so no grid warning
     assert record["grid_check"]["nz"] == 80
-    assert record["grid_check"]["shift_in_sd"]["delta_deg"] > 2.0
-    assert any(w.startswith("at nz = 80 the best fit moves") for w in record["warnings"])
+    assert all(abs(v) < GRID_SHIFT_LIMIT for v in record["grid_check"]["shift_in_sd"].values())
+    assert not any(w.startswith("at nz = 80 the best fit moves") for w in record["warnings"])
     # reduced: the committed campaigns of the results table load, and their records exist (their
     # fits take up to a minute each; calibration/results/*.log keep those runs)
     names = results_table_campaigns()
