@@ -9,6 +9,7 @@ finite.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 import jax
@@ -505,6 +506,9 @@ class Interface(AtTimes):
 
     def of_block(self, block):
         return block.b if block.b is not None else block.locate(block.U, block.C0)
+
+
+HANN_VARIANCE = 1.0 / 3.0 - 2.0 / math.pi**2  # of WindowedInterface's weight cos^2(pi x / 2)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -36,8 +36,9 @@ MAX_WINDOW_CELLS = 50.0  # interface_window: half-width in cells of interface tr
 # interface_window by default: 0, b compared at the data times. Windows of 1.5 cells of travel
 # remove the cell-crossing wiggle from the misfit's derivative and, on the dense twin series,
 # most of the grid's bias (docs/twin_coverage.md), but their widths follow the data's own speed
-# and curvature, which a sparse series does not resolve: on 4 points over 0.6 s (a design check)
-# the windows biased b by several sigma. A campaign with a dense series asks for them.
+# and curvature, which sparse or raw series do not resolve (with 1.5 as default, wpd_twin fitted
+# at chi2/dof 49, and a refit of the model's own b at 4 points over 0.6 s ended at chi2 768).
+# A campaign with a dense series asks for them.
 DEFAULT_WINDOW_CELLS = 0.0
 MESSAGE = 330  # characters at most of a planning error quoted after the campaign's file and line
 

@@ -41,7 +41,7 @@ from jaxflow import timegrid
 from jaxflow._numerics import x64_methods
 from jaxflow._pytree import along
 from jaxflow.calibrate.campaign import MU2_GAP_DEG
-from jaxflow.observables import WindowedInterface, threshold_height
+from jaxflow.observables import HANN_VARIANCE, WindowedInterface, threshold_height
 from jaxflow.profiles import BagnoldProfile, ExponentialProfile, LinearProfile
 from jaxflow.rheology import RHEOLOGIES
 from jaxflow.scene import Scene
@@ -51,7 +51,6 @@ from jaxflow.sources import OPTIONAL_TERMS, Friction
 from jaxflow.timegrid import MAX_TIME
 
 WINDOW_POINTS = 97  # nodes per window of b (interface_window): 0.1% of the derivative at nz 100-200
-HANN_VARIANCE = 1.0 / 3.0 - 2.0 / math.pi**2  # of the Hann weight cos^2(pi x / 2) on [-1, 1]
 WINDOW_BIAS = 0.1  # a window's smoothing bias at most this fraction of its point's sigma
 DEFAULTS = {"h": 0.02, "b0": 0.005, "initial_profile": "linear", "alpha1": 70.0, "alpha2": 0.1,
             "beta": 130.0, "alpha3": 545.0, "g": 9.81, "delta_deg": 26.0,
