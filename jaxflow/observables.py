@@ -509,6 +509,8 @@ class Interface(AtTimes):
 
 
 HANN_VARIANCE = 1.0 / 3.0 - 2.0 / math.pi**2  # of WindowedInterface's weight cos^2(pi x / 2)
+#: WindowedInterface's nodes per window, by method (measured: docs/derivatives.md)
+WINDOW_POINTS = {"momentum": 25, "profile": 97}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -537,14 +539,20 @@ class WindowedInterface(Interface):
     * ``"profile"``: the mean of the plan's reconstruction of b from U at the nodes (any source).
 
     ``half_width`` [s] (> 0; one for all times or one per time), ``points``: nodes per window
-    (odd, >= 5); the window is shortened to fit in t >= 0 (at t = 0 it is b0, exact). Choose the
+    (odd, >= 5; default :data:`WINDOW_POINTS` of the method). The momentum mean is, summed by
+    parts, a weighted sum of M at the nodes, and M (an integral over the depth and, through the
+    balance, over time) is smooth in time: 25 nodes give the derivative of b(0.3 s) within
+    0.035% at nz = 200 (97: 0.029%; 13: 0.050%) at a quarter of the cost. The reconstructed b
+    wiggles at each cell the interface crosses, and its mean needs the nodes to resolve that:
+    1.0% with 25 nodes, 0.31% with 49, 0.09% with 97 (``docs/derivatives.md``). The window is
+    shortened to fit in t >= 0 (at t = 0 it is b0, exact). Choose the
     width from the interface's speed: ``benchmarks/derivatives.py`` uses 1.5 and 3 cells of
     travel, a campaign's ``interface_window = N`` uses N (default 0: none), each window capped
     where b turns so that its smoothing bias stays a tenth of the point's sigma.
     """
 
     half_width: float | tuple = 0.0
-    points: int = 97
+    points: int | None = None
     method: str = "momentum"
 
     def _offsets(self):
@@ -555,6 +563,11 @@ class WindowedInterface(Interface):
         return t[:, None] + half[:, None] * x[None], w / w.sum()
 
     def __post_init__(self):
+        if self.method not in WINDOW_POINTS:
+            raise ValueError(f"WindowedInterface: method = {self.method!r}; valid: 'momentum' "
+                             "or 'profile'")
+        if self.points is None:
+            object.__setattr__(self, "points", WINDOW_POINTS[self.method])
         widths = np.atleast_1d(np.asarray(self.half_width, dtype=object))
         for w in widths:
             if not (isinstance(w, (int, float)) and 0.0 < w < np.inf):
@@ -566,9 +579,6 @@ class WindowedInterface(Interface):
         if not (isinstance(self.points, int) and self.points >= 5 and self.points % 2 == 1):
             raise ValueError(f"WindowedInterface: points = {self.points!r}; valid: an odd "
                              "integer >= 5")
-        if self.method not in ("momentum", "profile"):
-            raise ValueError(f"WindowedInterface: method = {self.method!r}; valid: 'momentum' "
-                             "or 'profile'")
 
     def of_block(self, block):
         if self.method == "profile":

@@ -148,7 +148,7 @@ def test_the_lowest_interface_from_the_momentum_balance_has_a_closer_derivative(
     assert momentum < 0.5 * reconstructed, (momentum, reconstructed)
 
 
-def windowed_b_derivative_error(nz, cells=3.0, method="momentum", points=97):
+def windowed_b_derivative_error(nz, cells=3.0, method="momentum", points=None):
     """rms relative error of d b(0.3 s)/d nu over +-1.5 cells of interface travel, for b plain
     (sample_b) and averaged over a Hann window of +-``cells`` cells of travel
     (observables.WindowedInterface, ``method``); the reference is the derivative of a cubic
@@ -182,12 +182,44 @@ def windowed_b_derivative_error(nz, cells=3.0, method="momentum", points=97):
     return errors[0], errors[1], float(v[middle, 1] - v[middle, 0]) / dz
 
 
+def test_the_momentum_mean_needs_a_quarter_of_the_nodes_the_reconstruction_needs():
+    # WindowedInterface's default nodes (observables.WINDOW_POINTS): 25 for the momentum mean, 97
+    # for the reconstruction's. The momentum mean is a weighted sum of M at the nodes, smooth in
+    # time; the reconstructed b wiggles at each cell crossed and its mean must resolve that.
+    # Measured at nz = 100, b at 0.2, 0.3, 0.5 s (22 deg, nu = 5e-5): momentum with 25 nodes
+    # against 97, values within 9e-5 cell and derivatives within 0.075%; the profile's, 0.75% at
+    # 0.3 s. Bounds: 1e-3 cell and 0.3% (about 4 to 10 times the measured) for the momentum mean;
+    # more than 0.3% somewhere for the profile's, so that the two defaults stay justified.
+    from jaxflow.observables import WINDOW_POINTS, WindowedInterface
+
+    assert WindowedInterface((0.3,), "w", half_width=0.01).points == WINDOW_POINTS["momentum"]
+    scene = jf.Scene.from_degrees(22.0)
+    dz = float(scene.h) / 100
+
+    def of(nu):
+        return scene.replace(rheology=jf.ConstantViscosity(nu))
+    spread = {}
+    for method, cells in (("momentum", 1.5), ("profile", 3.0)):
+        obs = tuple(WindowedInterface((0.2, 0.3, 0.5), f"w{n}", half_width=cells * dz / 0.0098,
+                                      points=n, method=method) for n in (25, 97))
+        plan = jf.plan(of(6e-5), nz=100, t_end=0.6, observe=obs)
+
+        def both(nu):
+            sol = jf.simulate(of(nu), plan=plan)
+            return jnp.stack([sol.observed["w25"], sol.observed["w97"]])
+        v, g = np.asarray(both(NU)), np.asarray(jax.jacfwd(both)(NU))
+        spread[method] = (np.max(np.abs(v[0] - v[1])) / dz,
+                          np.max(np.abs(g[0] - g[1]) / np.abs(g[1])))
+    assert spread["momentum"][0] < 1e-3 and spread["momentum"][1] < 3e-3, spread
+    assert spread["profile"][1] > 3e-3, spread
+
+
 @pytest.mark.parametrize("method", ["momentum", "profile"])
 def test_a_window_of_a_few_cells_removes_the_interface_wiggle_from_the_derivative(method):
     # The plain b(0.3 s) derivative wiggles each time the interface crosses a cell: measured
     # 6.3% and 6.8% rms at nz = 50 and 100, at every nz alike (docs/derivatives.md). Averaged
-    # over +-3 cells of travel (97 nodes) it is measured 0.19% and 0.11% (b of the profile) and
-    # 0.07% at nz = 100 (b of the momentum balance). Bounds: the issue's 1% for the windowed
+    # over +-3 cells of travel it is measured 0.19% and 0.11% (b of the profile, 97 nodes) and
+    # 0.08% at nz = 100 (b of the momentum balance, 25 nodes). Bounds: the issue's 1% for the windowed
     # derivative; 3% for the plain one, so that the test fails if the wiggle the window removes
     # is no longer there to remove (the test would then prove nothing). The window's bias
     # (0.13 half_width^2 b'') is measured 0.06 and 0.04 cell: bound 0.2 cell.
@@ -200,7 +232,7 @@ def test_a_window_of_a_few_cells_removes_the_interface_wiggle_from_the_derivativ
 
 def test_the_momentum_b_derivative_error_falls_with_the_grid():
     # b(0.3 s) of the momentum balance over +-1.5 cells of travel: the rms error of its nu
-    # derivative is measured 0.090%, 0.029%, 0.012% at nz = 100, 200, 400 (fitted order 1.45,
+    # derivative is measured 0.100%, 0.035%, 0.012% at nz = 100, 200, 400 (fitted order 1.45,
     # docs/derivatives.md); b of the profile over +-3 cells stalls at about 0.1% (order 0.11),
     # and so does the plain b at 6-9%. The test fails if the error stops falling: fitted order
     # >= 1 over nz = 50, 100, 200 (the issue's bound), each below the issue's 1%.

@@ -50,7 +50,6 @@ from jaxflow.simulate import simulate
 from jaxflow.sources import OPTIONAL_TERMS, Friction
 from jaxflow.timegrid import MAX_TIME
 
-WINDOW_POINTS = 97  # nodes per window of b (interface_window): 0.1% of the derivative at nz 100-200
 WINDOW_BIAS = 0.1  # a window's smoothing bias at most this fraction of its point's sigma
 DEFAULTS = {"h": 0.02, "b0": 0.005, "initial_profile": "linear", "alpha1": 70.0, "alpha2": 0.1,
             "beta": 130.0, "alpha3": 545.0, "g": 9.81, "delta_deg": 26.0,
@@ -204,7 +203,7 @@ class Misfit:
             source = planning.source
             method = ("profile" if source.depth_dependent or source.time_dependent
                       else "momentum")
-            window = (WindowedInterface(tuple(sample_times), "windowed_b", points=WINDOW_POINTS,
+            window = (WindowedInterface(tuple(sample_times), "windowed_b",
                                         half_width=self._window_widths(interface, sample_times),
                                         method=method),)
         plan = timegrid.plan(planning, nz=c.nz, t_end=t_end, snapshots=tuple(snap_times),
