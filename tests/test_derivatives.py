@@ -204,7 +204,7 @@ def test_the_momentum_mean_needs_a_quarter_of_the_nodes_the_reconstruction_needs
                                       points=n, method=method) for n in (25, 97))
         plan = jf.plan(of(6e-5), nz=100, t_end=0.6, observe=obs)
 
-        def both(nu):
+        def both(nu, plan=plan):
             sol = jf.simulate(of(nu), plan=plan)
             return jnp.stack([sol.observed["w25"], sol.observed["w97"]])
         v, g = np.asarray(both(NU)), np.asarray(jax.jacfwd(both)(NU))
@@ -219,9 +219,9 @@ def test_a_window_of_a_few_cells_removes_the_interface_wiggle_from_the_derivativ
     # The plain b(0.3 s) derivative wiggles each time the interface crosses a cell: measured
     # 6.3% and 6.8% rms at nz = 50 and 100, at every nz alike (docs/derivatives.md). Averaged
     # over +-3 cells of travel it is measured 0.19% and 0.11% (b of the profile, 97 nodes) and
-    # 0.08% at nz = 100 (b of the momentum balance, 25 nodes). Bounds: the 1% for the windowed
-    # derivative; 3% for the plain one, so that the test fails if the wiggle the window removes
-    # is no longer there to remove (the test would then prove nothing). The window's bias
+    # 0.08% at nz = 100 (b of the momentum balance, 25 nodes). Bounds: the 1% for the
+    # windowed derivative; 3% for the plain one, so that the test fails if the wiggle the window
+    # removes is no longer there to remove (the test would then prove nothing). The window's bias
     # (0.13 half_width^2 b'') is measured 0.06 and 0.04 cell: bound 0.2 cell.
     for nz in (50, 100):
         plain, windowed, bias = windowed_b_derivative_error(nz, method=method)
