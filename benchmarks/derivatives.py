@@ -122,11 +122,10 @@ def cases(nodes=False):
         f = lambda m: jf.simulate(scene(m), plan=plan).t_stop  # noqa: E731
         return f, 28.0, 0.25, 4, plan.dt
 
-    if nodes:  # nodes per window: (label, build) of the node-count comparison
-        return [(f"{method}, +-{cells:g} cells, {points} nodes", b_windowed(cells, method, points))
-                for method, cells, counts in (("momentum", 1.5, (13, 25, 97)),
-                                              ("profile", 3.0, (25, 49, 97)))
-                for points in counts]
+    if nodes:  # nodes per window of the profile's mean: (label, build) of the comparison (the
+        # momentum mean sums over every step of the projection scheme, it takes no nodes)
+        return [(f"profile, +-3 cells, {points} nodes", b_windowed(3.0, "profile", points))
+                for points in (25, 49, 97)]
     return [("t_stop wrt nu", "steps", t_stop_nu), ("t_stop wrt delta", "steps", t_stop_delta),
             ("b(0.3 s) wrt nu", "cells", b_at),
             ("b(0.3 s), +-3-cell window of the profile's b, wrt nu", "cells",
@@ -179,7 +178,8 @@ def near_stop(sizes=SIZES, reference_nz=1600, cells=1.5):
 
 
 def node_counts(sizes=(100, 200)):
-    """rms error of d b(0.3 s)/d nu against the nodes per window (WindowedInterface.points)."""
+    """rms error of d b(0.3 s)/d nu against the nodes per window of the profile's mean
+    (WindowedInterface.points)."""
     rows = []
     for label, build in cases(nodes=True):
         for nz in sizes:
@@ -231,11 +231,11 @@ def main():
                      f"{r['wiggle']:.4f} {r['wiggle_unit']} | {r['order']:.2f} |")
     lines += ["", "Windows of the parameter: nu +-5% (t_stop, t_c, b_min, misfits), +-1.5 cells "
               "of interface travel (b at 0.3 s), delta +-0.1 deg, mu2 +-0.25 deg. Time windows of "
-              "b (observables.WindowedInterface, its default nodes: 25 for 'momentum', 97 for "
-              "'profile'): a Hann weight over +-1.5 or +-3 "
+              "b (observables.WindowedInterface): a Hann weight over +-1.5 or +-3 "
               "cells of interface travel (half-width N dZ / 0.0098 m/s), of the reconstructed b "
-              "(method 'profile') or of b from the momentum balance dM/dt = -S (h - b) "
-              "(method 'momentum'). The misfit: b at 12 times in [0.05, 0.6] s against b of an "
+              "at 97 nodes a window (method 'profile') or of b from the momentum balance "
+              "dM/dt = -S (h - b) over every step (method 'momentum'). The misfit: b at 12 "
+              "times in [0.05, 0.6] s against b of an "
               "nz = 400 run at nu = 4e-5, sigma = 1e-4 m. t_c and b_min: the Solution's, from "
               "the momentum interface of every step (observables.lowest_of_balance), and, for "
               "comparison, observables.lowest_interface of the same runs' reconstructed b (every "
@@ -253,7 +253,8 @@ def main():
               f"{first['reconstruction_order']:.2f}, momentum {first['momentum_order']:.2f}.", ""]
     lines += ["## Nodes per window", "",
               "rms error of d b(0.3 s)/d nu (as in the table above) against the nodes a window "
-              "takes (WindowedInterface.points; see `node_counts` in the script).", "",
+              "of the reconstructed b takes (WindowedInterface.points; see `node_counts` in the "
+              "script); the momentum mean sums over every step and takes none.", "",
               "| window | nz | rms error | max error |", "| --- | --- | --- | --- |"]
     for r in counts:
         lines.append(f"| {r['window']} | {r['nz']} | {r['rms']:.3%} | {r['max']:.3%} |")

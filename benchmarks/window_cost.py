@@ -1,13 +1,14 @@
 """What windows of b cost a calibration: the twin's Jacobian with and without them.
 
 The campaign `calibration/twin_constant.toml` (198 observations, 3 slopes, nz = 100) is compared
-with b at the data times (`interface_window = 0`) and with b of the momentum balance averaged over
-+-1.5 cells of interface travel (its own setting), the window taking 13, 25, 49 or 97 nodes
-(`observables.WindowedInterface.points`; 25 is the default of the momentum mean). For each, one
-forward-mode Jacobian of the residuals (what Gauss-Newton, `grid_check` and `design` use, and what
-the sampler's gradient costs about) and one evaluation of the residuals, at the truth (5e-5 m^2/s,
-26 deg), each the median of REPEATS runs interleaved across the variants after compilation, and
-chi^2 at the truth, whose change with the nodes is the quadrature's error.
+with b at the data times (`interface_window = 0`), with b of the momentum balance averaged over
++-1.5 cells of interface travel (its own setting: the projection scheme forms the mean from
+M = int U dZ after every step, `observables.WindowedInterface.of_steps`), and with the mean of
+the reconstructed b over the same windows (`method = "profile"`, at 25 and 97 nodes per window,
+`WindowedInterface.points`). For each, one forward-mode Jacobian of the residuals (what
+Gauss-Newton, `grid_check` and `design` use, and what the sampler's gradient costs about) and one
+evaluation of the residuals, at the truth (5e-5 m^2/s, 26 deg), each the median of REPEATS runs
+interleaved across the variants after compilation, and chi^2 at the truth.
 
     python benchmarks/window_cost.py      # writes docs/window_cost.md and docs/window_cost.json
 """
@@ -33,24 +34,26 @@ jax.config.update("jax_enable_x64", True)
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 CAMPAIGN = "calibration/twin_constant.toml"
 REPEATS = 7
-NODES = (13, 25, 49, 97)
+NODES = (25, 97)  # of the profile's mean
 TRUTH = (5e-5, 26.0)
 
 
 def variants():
-    """(label, window cells, nodes or None) of each variant."""
-    return [("b at the data times", 0.0, None)] + [
-        (f"+-1.5 cells, {n} nodes", 1.5, n) for n in NODES]
+    """(label, window cells, method or None, nodes or None) of each variant."""
+    return [("b at the data times", 0.0, None, None),
+            ("+-1.5 cells, momentum, every step", 1.5, "momentum", None)] + [
+        (f"+-1.5 cells, profile, {n} nodes", 1.5, "profile", n) for n in NODES]
 
 
-def misfit_of(campaign, cells, nodes):
-    """The campaign's Misfit with ``interface_window = cells`` and windows of ``nodes`` nodes."""
+def misfit_of(campaign, cells, method, nodes):
+    """The campaign's Misfit with ``interface_window = cells``, its windows of ``method`` (and
+    ``nodes`` nodes)."""
     misfit = Misfit(dataclasses.replace(campaign, interface_window=cells))
-    if nodes is None:
+    if method is None:
         return misfit
     for g in misfit.groups:
         plan = g["plan"]
-        observe = tuple(dataclasses.replace(o, points=nodes)
+        observe = tuple(dataclasses.replace(o, method=method, points=nodes)
                         if isinstance(o, WindowedInterface) else o for o in plan.observe)
         g["plan"] = dataclasses.replace(plan, observe=observe)
     return misfit
@@ -61,11 +64,11 @@ def main():
     campaign = load_campaign(ROOT / CAMPAIGN)
     p = jnp.asarray(TRUTH)
     runs = []
-    for label, cells, nodes in variants():
-        m = misfit_of(campaign, cells, nodes)
+    for label, cells, method, nodes in variants():
+        m = misfit_of(campaign, cells, method, nodes)
         jac, res = jax.jit(m.jacobian_physical), jax.jit(m.residuals_physical)
         jax.block_until_ready((jac(p), res(p)))  # compiled
-        runs.append(dict(label=label, cells=cells, nodes=nodes, jac=jac, res=res,
+        runs.append(dict(label=label, cells=cells, method=method, nodes=nodes, jac=jac, res=res,
                          chi2=float(jnp.sum(res(p) ** 2)), t_jac=[], t_res=[]))
     for _ in range(REPEATS):  # interleaved: every variant sees the same machine
         for r in runs:
@@ -76,12 +79,13 @@ def main():
             jax.block_until_ready(r["res"](p))
             r["t_res"].append(time.perf_counter() - t0)
     base = float(np.median(runs[0]["t_jac"]))
-    rows = [dict(variant=r["label"], interface_window=r["cells"], nodes=r["nodes"],
+    rows = [dict(variant=r["label"], interface_window=r["cells"], method=r["method"],
+                 nodes=r["nodes"],
                  jacobian_s=float(np.median(r["t_jac"])),
                  residuals_s=float(np.median(r["t_res"])),
                  jacobian_vs_plain=float(np.median(r["t_jac"])) / base, chi2_truth=r["chi2"])
             for r in runs]
-    reference = rows[-1]["chi2_truth"]  # the most nodes
+    reference = rows[1]["chi2_truth"]  # the momentum mean
     meta = dict(command="python benchmarks/window_cost.py", jax=jax.__version__,
                 machine=platform.processor() or platform.machine(), cores=os.cpu_count(),
                 load_at_end=os.getloadavg()[0], repeats=REPEATS,
@@ -94,13 +98,14 @@ def main():
              "end); the method is in the script's docstring. Campaign "
              f"`{CAMPAIGN}` at the truth; medians of {REPEATS} interleaved runs.", "",
              "| b compared | Jacobian [s] | × plain | residuals [s] | χ² at the truth | "
-             "χ² − χ² (97 nodes) |", "| --- | --- | --- | --- | --- | --- |"]
+             "χ² − χ² (momentum) |", "| --- | --- | --- | --- | --- | --- |"]
     for r in rows:
-        change = "" if r["nodes"] is None else f"{r['chi2_truth'] - reference:+.4f}"
+        change = "" if r["method"] is None else f"{r['chi2_truth'] - reference:+.4f}"
         lines.append(f"| {r['variant']} | {r['jacobian_s']:.4f} | {r['jacobian_vs_plain']:.1f} "
                      f"| {r['residuals_s']:.4f} | {r['chi2_truth']:.4f} | {change} |")
-    lines += ["", "The derivative the nodes give (d b(0.3 s)/d nu against a smooth reference) is "
-              "in `docs/derivatives.md`, section \"Nodes per window\".", ""]
+    lines += ["", "The derivatives each gives (d b(0.3 s)/d nu against a smooth reference) are "
+              "in `docs/derivatives.md`; the profile's nodes in its section \"Nodes per "
+              "window\".", ""]
     (ROOT / "docs" / "window_cost.md").write_text("\n".join(lines))
     print("\n".join(lines))
 

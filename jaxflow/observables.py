@@ -531,24 +531,27 @@ class WindowedInterface(Interface):
       for M = int_b^h U dZ and a source constant in depth; the projection scheme keeps this
       balance exactly (the projection restores, cell by cell, the momentum the source removes
       from the cells at rest). The weighted mean of b is then sum_k c_k [h + (M_{k+1} - M_k) /
-      (S(t_{k+1/2}) (t_{k+1} - t_k))] over the window's nodes, c_k the Hann weight at the
-      midpoints: it needs only the profile sums, it is as exact as M (an integral, far smoother
-      in the parameters than any pointwise reconstruction), and it stays within a fraction of a
-      cell up to the stop (``docs/derivatives.md``). Sources varying in depth (side walls) are
-      refused; with a source varying in time, S must keep away from 0 within each window.
+      (S(t_{k+1/2}) (t_{k+1} - t_k))], c_k the Hann weight at the midpoints: it needs only the
+      profile sums, it is as exact as M (an integral, far smoother in the parameters than any
+      pointwise reconstruction), and it stays within a fraction of a cell up to the stop
+      (``docs/derivatives.md``). The projection scheme sums over every step in the window
+      (:meth:`of_steps`, from M after each step, one number per step that the driver keeps
+      anyway), so it takes no nodes and costs a Jacobian 1.8 times that of b at the data times
+      (``docs/window_cost.md``); the exact scheme sums over :meth:`nodes`. Sources varying in
+      depth (side walls) are refused; with a source varying in time, S must keep away from 0
+      within each window.
     * ``"profile"``: the mean of the plan's reconstruction of b from U at the nodes (any source).
 
     ``half_width`` [s] (> 0; one for all times or one per time), ``points``: nodes per window
-    (odd, >= 5; default :data:`WINDOW_POINTS` of the method). The momentum mean is, summed by
-    parts, a weighted sum of M at the nodes, and M (an integral over the depth and, through the
-    balance, over time) is smooth in time: 25 nodes give the derivative of b(0.3 s) within
-    0.035% at nz = 200 (97: 0.029%; 13: 0.050%) at a quarter of the cost. The reconstructed b
-    wiggles at each cell the interface crosses, and its mean needs the nodes to resolve that:
-    1.0% with 25 nodes, 0.31% with 49, 0.09% with 97 (``docs/derivatives.md``). The window is
-    shortened to fit in t >= 0 (at t = 0 it is b0, exact). Choose the
-    width from the interface's speed: ``benchmarks/derivatives.py`` uses 1.5 and 3 cells of
-    travel, a campaign's ``interface_window = N`` uses N (default 0: none), each window capped
-    where b turns so that its smoothing bias stays a tenth of the point's sigma.
+    (odd, >= 5; default :data:`WINDOW_POINTS` of the method; the projection scheme's momentum
+    mean ignores them). The reconstructed b wiggles at each cell the interface crosses, and its
+    mean needs the nodes to resolve that: 1.0% error on d b(0.3 s)/d nu with 25 nodes, 0.31%
+    with 49, 0.09% with 97 at nz = 200 (``docs/derivatives.md``). The window is shortened to fit
+    in t >= 0 (at t = 0 it is b0, exact); a plan runs on to the end of the last window
+    (:meth:`reach`). Choose the width from the interface's speed: ``benchmarks/derivatives.py``
+    uses 1.5 and 3 cells of travel, a campaign's ``interface_window = N`` uses N (default 0:
+    none), each window capped where b turns so that its smoothing bias stays a tenth of the
+    point's sigma.
     """
 
     half_width: float | tuple = 0.0
@@ -579,6 +582,47 @@ class WindowedInterface(Interface):
         if not (isinstance(self.points, int) and self.points >= 5 and self.points % 2 == 1):
             raise ValueError(f"WindowedInterface: points = {self.points!r}; valid: an odd "
                              "integer >= 5")
+
+    @property
+    def stepwise(self):
+        """True when a scheme with time steps forms the mean from M of every step
+        (:meth:`of_steps`) rather than at :meth:`nodes`: the momentum mean."""
+        return self.method == "momentum"
+
+    def reach(self):
+        """The latest time [s] a window needs: the run must reach it (a window cut by the end
+        of the run would take M as constant past it, b = h there)."""
+        t = np.asarray(self.times, float)
+        return float(np.max(t + np.minimum(np.asarray(self.half_width, float), t), initial=0.0))
+
+    def of_steps(self, M, dt, dt_min, scene):
+        """The momentum mean from M = int_b^h U dZ [m^2/s] after every step, M[k] at t = k dt
+        (k = 0 the initial state): sum_k c_k [h + (M_{k+1} - M_k) / (S(t_{k+1/2}) dt)], c_k the
+        Hann weight at the step midpoints t_{k+1/2} normalised over the window, a Riemann sum of
+        the weight (smooth, vanishing at the window's ends with its slope) over every step in it.
+        dt [s] may be traced (an adaptive plan: the weights follow the steps, continuously);
+        dt_min [s], a number, bounds it from below and fixes the steps gathered per window."""
+        t = np.asarray(self.times, float)
+        half = np.minimum(np.asarray(self.half_width, float) * np.ones_like(t), t)
+        dtype = M.dtype
+        n = M.shape[0] - 1  # steps recorded
+        G = int(min(n, math.ceil(2.0 * float(half.max(initial=0.0)) / dt_min) + 2))
+        k0 = jnp.clip(jnp.floor(jnp.asarray(t - half, dtype) / dt), 0, n - G).astype(jnp.int32)
+        k = k0[:, None] + jnp.arange(G, dtype=jnp.int32)[None]  # (times, G) steps k -> k + 1
+        mid = (k.astype(dtype) + 0.5) * dt
+        x = (mid - jnp.asarray(t, dtype)[:, None]) / jnp.asarray(np.where(half > 0, half, 1.0),
+                                                                 dtype)[:, None]
+        c = jnp.where(jnp.abs(x) < 1.0, jnp.cos(0.5 * jnp.pi * x) ** 2, 0.0)
+        # a window that holds no midpoint (narrower than a step): b of the two steps around t,
+        # interpolated linearly
+        tent = jnp.maximum(1.0 - jnp.abs(mid - jnp.asarray(t, dtype)[:, None]) / dt, 0.0)
+        c = jnp.where(jnp.any(c > 0.0, axis=1, keepdims=True), c, tent)
+        S = scene.source_at(mid, 0.0)
+        ok = S != 0.0
+        b_k = scene.h + (M[k + 1] - M[k]) / (jnp.where(ok, S, 1.0) * dt)
+        b_k = jnp.clip(jnp.where(ok, b_k, scene.h), 0.0, scene.h)
+        b = jnp.sum(c * b_k, axis=1) / jnp.sum(c, axis=1)
+        return jnp.where(jnp.asarray(half > 0.0), b, scene.b0)
 
     def of_block(self, block):
         if self.method == "profile":

@@ -253,7 +253,9 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
     dtype: "float64" or "float32"; interface: "continuous", "eq32" or "eq31";
     dt_max: largest time step of the moving-interface scheme [s] (its first step, section 4.1);
     adaptive, track_lowest: see :class:`Plan` (projection scheme); observe: further
-    observations (:class:`~jaxflow.observables.AtTimes`), their times within [0, t_end].
+    observations (:class:`~jaxflow.observables.AtTimes`), their times within [0, t_end]; the
+    run goes on to the end of the last window of a
+    :class:`~jaxflow.observables.WindowedInterface` (``reach``) when that is later.
 
     The settings every scheme shares are checked here; the chosen scheme then plans itself
     (``make_plan`` of its module in :mod:`jaxflow.schemes`).
@@ -308,6 +310,8 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
             raise ValueError(f"observe: {r!r} is not an observation (jaxflow.observables.AtTimes)")
     observe = tuple(dataclasses.replace(r, times=checked(r.times, f"{r.field} time"))
                     for r in observe)
+    # a window of b around a time near t_end needs the run past it (observables.WindowedInterface)
+    t_end = max([t_end, *(r.reach() for r in observe if hasattr(r, "reach"))])
     return module.make_plan(scene, Settings(
         scheme=chosen, reason=reason, nz=nz, courant=courant,
         courant_given=given["courant"] is not None, stepping=stepping, dtype=dtype,

@@ -182,17 +182,18 @@ def windowed_b_derivative_error(nz, cells=3.0, method="momentum", points=None):
     return errors[0], errors[1], float(v[middle, 1] - v[middle, 0]) / dz
 
 
-def test_the_momentum_mean_needs_a_quarter_of_the_nodes_the_reconstruction_needs():
-    # WindowedInterface's default nodes (observables.WINDOW_POINTS): 25 for the momentum mean, 97
-    # for the reconstruction's. The momentum mean is a weighted sum of M at the nodes, smooth in
-    # time; the reconstructed b wiggles at each cell crossed and its mean must resolve that.
-    # Measured at nz = 100, b at 0.2, 0.3, 0.5 s (22 deg, nu = 5e-5): momentum with 25 nodes
-    # against 97, values within 9e-5 cell and derivatives within 0.075%; the profile's, 0.75% at
-    # 0.3 s. Bounds: 1e-3 cell and 0.3% (about 4 to 10 times the measured) for the momentum mean;
-    # more than 0.3% somewhere for the profile's, so that the two defaults stay justified.
+def test_the_reconstruction_mean_needs_its_97_nodes():
+    # WindowedInterface's default nodes for the mean of the reconstructed b
+    # (observables.WINDOW_POINTS["profile"]): that b wiggles at each cell the interface crosses
+    # and the mean must resolve it. Measured at nz = 100, b at 0.2, 0.3, 0.5 s (22 deg,
+    # nu = 5e-5): the derivative with 25 nodes differs from that with 97 by 0.75% at 0.3 s.
+    # Bound: more than 0.3%, so that the default stays justified. The momentum mean takes no
+    # nodes on the projection scheme (every step, WindowedInterface.of_steps): its two node
+    # counts give the same numbers to round-off (1e-15 m).
     from jaxflow.observables import WINDOW_POINTS, WindowedInterface
 
-    assert WindowedInterface((0.3,), "w", half_width=0.01).points == WINDOW_POINTS["momentum"]
+    assert WindowedInterface((0.3,), "w", half_width=0.01, method="profile").points == \
+        WINDOW_POINTS["profile"]
     scene = jf.Scene.from_degrees(22.0)
     dz = float(scene.h) / 100
 
@@ -208,10 +209,27 @@ def test_the_momentum_mean_needs_a_quarter_of_the_nodes_the_reconstruction_needs
             sol = jf.simulate(of(nu), plan=plan)
             return jnp.stack([sol.observed["w25"], sol.observed["w97"]])
         v, g = np.asarray(both(NU)), np.asarray(jax.jacfwd(both)(NU))
-        spread[method] = (np.max(np.abs(v[0] - v[1])) / dz,
-                          np.max(np.abs(g[0] - g[1]) / np.abs(g[1])))
-    assert spread["momentum"][0] < 1e-3 and spread["momentum"][1] < 3e-3, spread
+        spread[method] = (np.max(np.abs(v[0] - v[1])), np.max(np.abs(g[0] - g[1]) / np.abs(g[1])))
+    assert spread["momentum"][0] < 1e-15 and spread["momentum"][1] < 1e-12, spread
     assert spread["profile"][1] > 3e-3, spread
+
+
+def test_a_window_near_the_end_of_the_run_extends_the_run():
+    # A window around t_end reaches past it: the plan runs on to its end (WindowedInterface.reach)
+    # instead of taking M as constant past the run, which gave b = h there and a mean off by 38
+    # cells (b 0.0122 m against 0.0046 m, nz = 100, +-1.5 cells). With the run extended, the mean
+    # at t = t_end = 0.3 s is measured within 2e-4 cell of that of a run to 0.5 s (the fixed
+    # grids' steps differ); bound 0.01 cell.
+    from jaxflow.observables import WindowedInterface
+
+    scene = jf.Scene.from_degrees(22.0, rheology=jf.ConstantViscosity(NU))
+    dz = float(scene.h) / 100
+    obs = WindowedInterface((0.3,), "bw", half_width=1.5 * dz / 0.0098)
+    short = jf.plan(scene, nz=100, t_end=0.3, observe=(obs,))
+    assert short.t_end >= obs.reach() > 0.3
+    means = [float(jf.simulate(scene, plan=jf.plan(scene, nz=100, t_end=t, observe=(obs,)))
+                   .observed["bw"][0]) for t in (0.3, 0.5)]
+    assert abs(means[0] - means[1]) < 0.01 * dz, means
 
 
 @pytest.mark.parametrize("method", ["momentum", "profile"])
@@ -246,25 +264,42 @@ def test_the_momentum_b_derivative_error_falls_with_the_grid():
 
 
 def test_the_momentum_window_is_exact_where_the_momentum_is_quadratic_in_time():
-    # combine() alone, on values made by hand: M(t) = M0 - S (h - b0) t + S v t^2 / 2 is the
+    # combine() (the nodes of a scheme without steps) and of_steps() (every step of the
+    # projection scheme), on values made by hand: M(t) = M0 - S (h - b0) t + S v t^2 / 2 is the
     # momentum of an interface b = b0 + v t under a constant S (dM/dt = -S (h - b)); a midpoint
     # difference of a quadratic is its exact derivative, and a symmetric weight leaves the
-    # linear b unchanged, so the window gives b(t) to round-off (1e-15 m), the window shortened
-    # at t = 0.01 s and b0 at t = 0. A source varying in depth is refused.
+    # linear b unchanged, so the nodes give b(t) to round-off (1e-15 m), the window shortened
+    # at t = 0.01 s and b0 at t = 0. of_steps (under jit, the step traced as on an adaptive
+    # plan): the steps' midpoints are not placed symmetrically about t, so their weights'
+    # centroid is off t by a little: measured 1.1e-9 m (0.2 ppm of b) with 10 to 50 steps per
+    # half-width; bound 1e-8 m, 5e-5 cell at nz = 100. A window narrower than half a step
+    # interpolates the b of the two steps around t linearly: exact for a linear b (1e-15 m). A
+    # source varying in depth is refused.
     from jaxflow.observables import WindowedInterface
 
     scene = jf.Scene.from_degrees(22.0)
     S, h, b0, v = float(scene.source_term), float(scene.h), float(scene.b0), 0.01
     times = (0.0, 0.01, 0.2, 0.5)
+
+    def momentum(t):
+        return 1e-3 - S * (h - b0) * t + 0.5 * S * v * t**2
+    expected = b0 + v * np.asarray(times)
     obs = WindowedInterface(times, "bw", half_width=0.05, points=9)
-    t = np.asarray(obs.nodes())
-    M = 1e-3 - S * (h - b0) * t + 0.5 * S * v * t**2
     with jax.enable_x64(True):
-        got = np.asarray(obs.combine(jnp.asarray(M / h), scene))
-    np.testing.assert_allclose(got, b0 + v * np.asarray(times), rtol=0, atol=1e-15)
+        got = np.asarray(obs.combine(jnp.asarray(momentum(np.asarray(obs.nodes())) / h), scene))
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-15)
+        for half, dt, tolerance in ((0.05, 1e-3, 1e-8), (0.05, 7.3e-4, 1e-8),
+                                    (2e-4, 1e-3, 1e-15)):
+            window = WindowedInterface(times, "bw", half_width=half)
+            M = jnp.asarray(momentum(np.arange(801) * dt))
+            got = jax.jit(lambda M, dt, w=window, low=0.9 * dt: w.of_steps(M, dt, low, scene))(
+                M, dt)
+            np.testing.assert_allclose(np.asarray(got), expected, rtol=0, atol=tolerance)
     walls = scene.replace(source=jf.SideWalls(mu_w=0.1, width=0.1))
     with pytest.raises(ValueError, match="method = 'profile'"):
-        obs.combine(jnp.asarray(M / h), walls)
+        obs.combine(jnp.asarray(momentum(np.asarray(obs.nodes())) / h), walls)
+    with pytest.raises(ValueError, match="method = 'profile'"):
+        jf.simulate(walls, plan=jf.plan(walls, nz=50, t_end=0.6, observe=(obs,)))
 
 
 def test_the_interface_near_the_stop_is_within_a_cell():

@@ -345,11 +345,12 @@ def solve_jvp(scene, tangents, plan):
     return along(lambda scene: _run(scene, plan), (scene,), (tangents,))
 
 
-def _block_steps(step, K, forward):
+def _block_steps(step, K, forward, means=False):
     """The K steps of a block, (U -> (U after the block, the K profiles before the projection))
-    and (U, max U of the last n_tops profiles -> the same after the block), as functions of
-    rows (:func:`~jaxflow._pytree.derivative_rows`) on a forward plan; a reverse plan keeps the
-    plain functions, which reverse mode can transpose."""
+    and (U, max U of the last n_tops profiles -> the same after the block, and with ``means``
+    the mean of U after each step, M / h), as functions of rows
+    (:func:`~jaxflow._pytree.derivative_rows`) on a forward plan; a reverse plan keeps the plain
+    functions, which reverse mode can transpose."""
     def advance(X, n, scene, aux, tangents):
         V = step(X, n, scene, aux, tangents)
         return jnp.where(V[:1] > 0.0, V, 0.0), V
@@ -362,10 +363,11 @@ def _block_steps(step, K, forward):
     def quiet(values, i, scene, aux, tangents):
         def one(X, k):
             X = advance(X, i * K + k, scene, aux, tangents)[0]
-            return X, X[:, -1]
-        X, tops = values
-        X, last = jax.lax.scan(one, X, jnp.arange(K, dtype=X.dtype))
-        return X, jnp.concatenate([tops, last.T], axis=1)[:, -tops.shape[1]:]
+            return X, (X[:, -1], jnp.mean(X, axis=1) if means else None)
+        X, tops = values[:2]
+        X, (last, mean) = jax.lax.scan(one, X, jnp.arange(K, dtype=X.dtype))
+        tops = jnp.concatenate([tops, last.T], axis=1)[:, -tops.shape[1]:]
+        return (X, tops, mean.T) if means else (X, tops)
 
     if forward:
         return derivative_rows(full), derivative_rows(quiet)
@@ -376,7 +378,7 @@ def _block_steps(step, K, forward):
     return plain(full), plain(quiet)
 
 
-def _while_blocks(block, done, held, carry, n_blocks, shape, dtype):
+def _while_blocks(block, done, held, carry, n_blocks, shapes, dtype):
     """The blocks in a ``lax.while_loop`` that ends at the stop or the end (``plan.adjoint =
     "forward"``): no iteration at all past them, where the scan of the default driver still
     visits every planned block to skip it. Forward mode differentiates through it; reverse mode
@@ -385,13 +387,14 @@ def _while_blocks(block, done, held, carry, n_blocks, shape, dtype):
         carry, rec = c
         i = carry[0][2].astype(jnp.int32)
         carry, b = block(carry, None, skipping=False)
-        return carry, rec.at[i].set(b)
+        return carry, tuple(r.at[i].set(v) for r, v in zip(rec, b, strict=True))
 
-    carry, rec = jax.lax.while_loop(lambda c: ~done(c[0][0]), body,
-                                    (carry, jnp.zeros((n_blocks, *shape), dtype)))
+    carry, rec = jax.lax.while_loop(lambda c: ~done(c[0][0]), body, (carry, tuple(
+        jnp.zeros((n_blocks, *shape), dtype) for shape in shapes)))
     (U, state, i), bufs = carry
     ran = jnp.arange(n_blocks) < i
-    return (state, bufs), jnp.where(ran[:, None, None], rec, held(U, state))
+    return (state, bufs), tuple(jnp.where(ran[:, None], r, h)
+                                for r, h in zip(rec, held(U, state), strict=True))
 
 
 def _needed_steps(times, dt, n_last):
@@ -408,16 +411,21 @@ def _run(scene, plan):
     n_tops = span + 4  # the moving samples of max U the stop's fit needs (r in [-2, 2] steps)
     n_blocks = plan.n_steps // K
     per_block = K if plan.track_lowest else K // every  # b values a block hands out
-    # the lowest interface from the momentum balance of every step (a source constant in depth):
-    # M / h of every step handed out as a second row next to b, the interface formed once after
-    # the scan (a few operations per block cost more than their arithmetic); from b of every
-    # step otherwise
+    # M / h after every step, handed out next to b (formed after the scan: a few operations per
+    # block cost more than their arithmetic), where the momentum balance needs it (a source
+    # constant in depth): the lowest interface (track_lowest; from b of every step otherwise)
+    # and the windows of the momentum mean (observables.WindowedInterface.of_steps)
+    everything = requests(plan)
+    windows = tuple(r for r in everything if getattr(r, "stepwise", False))
+    if windows and scene.source.depth_dependent:
+        raise ValueError("WindowedInterface: method = 'momentum' needs a source constant in "
+                         "depth (the balance dM/dt = -S (h - b)); use method = 'profile'")
     balance = plan.track_lowest and not scene.source.depth_dependent
-    lanes = 2 if balance else 1
+    stepwise = balance or bool(windows)
     interface = BATCHED_INTERFACES[plan.interface]
     steps, quiet_steps = _block_steps(
         implicit_step if plan.stepping == "implicit" else explicit_step, K,
-        plan.adjoint == "forward")
+        plan.adjoint == "forward", means=stepwise)
 
     aux = prepare(scene, plan, dtype)
     dt0 = jax.lax.stop_gradient(aux.dt)
@@ -425,7 +433,7 @@ def _run(scene, plan):
     n_run = blocks_needed(plan.t_end, K, dt0) if plan.adaptive else float(n_blocks)
 
     # the observations (jaxflow.observables.AtTimes): the two steps around each of their times
-    obs = requests(plan)
+    obs = tuple(r for r in everything if r not in windows)
     obs_times = [jnp.asarray(r.nodes(), dtype) for r in obs]
     needs = [_needed_steps(times, dt0, n_run * K) for times in obs_times]
     # an observation whose rows take no more memory than a block's profiles stores them (and
@@ -514,12 +522,11 @@ def _run(scene, plan):
         if plan.track_lowest:  # b at every step: the lowest interface whatever the cadence
             own = settle(U, guess, times)
             b_out = b_all = locate(U, own)
-            lows = jnp.mean(U, axis=1) if balance else None  # M / h after each step
         else:
             rec = slice(every - 1, None, every)
             C0 = guess[rec] if every == K else settle(U[rec], guess[rec], times[rec])
             b_out = locate(U[rec], C0)
-            lows = None
+        rows = (b_out, jnp.mean(U, axis=1)) if stepwise else (b_out,)  # M / h after each step
 
         def formed(U):  # the observations formed in the block, at their positions in it
             out = []
@@ -550,18 +557,18 @@ def _run(scene, plan):
         # a stored observation keeps its rows and their first-guess C0, settled at the end
         values = tuple((U[pos], guess[pos]) if keep else next(inside)
                        for pos, keep in zip(positions, stored, strict=True))
-        rows = b_out[None] if lows is None else jnp.stack([b_out, lows])
         return ((jnp.maximum(tops[-n_tops:], 0.0), t_stop, b_out[-1], fit_window, n_stop),
                 (rows, values))
 
-    def observe_end(state, U_end, tops, i):
+    def observe_end(state, ends, i):
         """:func:`observe` for a block without a stop or an observation inside it: b at its end
-        (``tops``: max U of its last n_tops profiles)."""
+        (``ends``: the last profile, max U of the last n_tops profiles, M / h of each step)."""
         _, t_stop, b_prev, fit_window, n_stop = state
+        U_end, tops = ends[:2]
         b = locate(U_end[None], curvature(b_prev, (((i + 1) * K) * aux.dt)[None]))
         moving = jnp.max(U_end) > 0.0
         return ((tops, jnp.where(moving, jnp.inf, t_stop), b[-1], fit_window, n_stop),
-                (b[None], fills(b[-1])))
+                ((b, *ends[2:]), fills(b[-1])))
 
     def full_block(core, positions, holds):
         U, state, i = core
@@ -573,9 +580,8 @@ def _run(scene, plan):
         """A block without an observation or the stop inside it: its last profile alone (and the
         top cells of its last n_tops)."""
         _, state, i = core
-        U_end, tops = ends
-        state, out = observe_end(state, U_end, tops, i)
-        return (U_end, state, i + 1), out
+        state, out = observe_end(state, ends, i)
+        return (ends[0], state, i + 1), out
 
     @jax.checkpoint
     def run_block(core, positions, holds):
@@ -587,7 +593,7 @@ def _run(scene, plan):
         U, state, i = core
         # the top cells of the last n_tops profiles ride along, for the stop's dense output
         # should the layer stop early in the next block
-        ends = jax.lax.cond(holds, lambda U, tops: (U, tops),
+        ends = jax.lax.cond(holds, lambda U, tops: (U, tops) + stepwise * (jnp.zeros(K, dtype),),
                             lambda U, tops: quiet_steps((U, tops), i, scene, aux), U, state[0])
         stopped = (state[0][-1] > 0.0) & (jnp.max(ends[0]) <= 0.0)
         return jax.lax.cond(holds | stopped,
@@ -598,15 +604,14 @@ def _run(scene, plan):
         """The rows where no block runs (U the last profile): b = h after the stop, else the
         last b; M / h of U (second row): unchanged, so that the momentum interface is h there."""
         b = jnp.where(jnp.isfinite(state[1]), scene.h, state[2])
-        return jnp.stack([jnp.full(per_block, b, dtype),
-                          jnp.full(per_block, jnp.mean(U), dtype)])[:lanes]
+        return (jnp.full(per_block, b, dtype),) + stepwise * (jnp.full(K, jnp.mean(U), dtype),)
 
     def skip_block(core, positions, holds):
         """A block after the stop (S >= 0 from now on, so U = 0 stays 0 and b = h) or past the
         end this evaluation needs: nothing computed, b held."""
         U, state, i = core
         rows = held(U, state)
-        return (U, state, i + 1), (rows, fills(rows[0, 0]))
+        return (U, state, i + 1), (rows, fills(rows[0][0]))
 
     def done(core):
         """Past the end this evaluation needs, or stopped with S >= 0 from now on."""
@@ -648,8 +653,8 @@ def _run(scene, plan):
     if plan.adjoint == "reverse":
         ((_, state, _), bufs), b = jax.lax.scan(block, carry, None, length=n_blocks)
     else:
-        (state, bufs), b = _while_blocks(block, done, held, carry, n_blocks, (lanes, per_block),
-                                         dtype)
+        (state, bufs), b = _while_blocks(block, done, held, carry, n_blocks,
+                                         ((per_block,), (K,))[:1 + stepwise], dtype)
 
     def stop(state, dt):
         """The stop refined by the fit over the window kept at the stop's step (once per run)."""
@@ -658,14 +663,15 @@ def _run(scene, plan):
                                valid=jnp.isfinite(t_stop) & (n >= n_tops - 1))
 
     dt = aux.dt
-    mean_U = b[:, 1].reshape(-1) if balance else None
-    b = jnp.concatenate([scene.b0[None], b[:, 0].reshape(-1)])  # the initial interface is exact
+    # M = int U dZ after each step (M[0]: the initial state)
+    M = scene.h * jnp.concatenate([jnp.mean(U0)[None], b[1].reshape(-1)]) if stepwise else None
+    b = jnp.concatenate([scene.b0[None], b[0].reshape(-1)])  # the initial interface is exact
     if plan.track_lowest:  # b of every step: the lowest of them, then the records
         def reconstructed():
             return lowest_interface(jnp.arange(b.shape[0], dtype=dtype) * dt, b)
         if balance:  # b_k = h + (M^{k+1} - M^k) / (S(t^k) dt); b of the step where S <= 0
             h = scene.h
-            M = h * jnp.concatenate([jnp.mean(U0)[None], mean_U])
+            mean_U = M[1:] / h
             S = jnp.broadcast_to(_source_now(scene, aux, jnp.arange(M.shape[0] - 1) * dt),
                                  mean_U.shape)
             moved = jnp.clip(h + jnp.diff(M) / (jnp.where(S > 0.0, S, 1.0) * dt), -h, h)
@@ -704,6 +710,8 @@ def _run(scene, plan):
         v = masked(need == 0, jnp.broadcast_to(r.of_block(initial), buf.shape), buf)
         w = w.reshape((-1,) + (1,) * (v.ndim - 1))
         observed[r.field] = r.combine((1.0 - w) * v[:n] + w * v[n:], scene)
+    for r in windows:  # the momentum means, from M of every step
+        observed[r.field] = r.of_steps(M, dt, plan.t_end / plan.n_steps, scene)
     return Solution.build(
         plan, t=t, b=b, t_stop=stop(state, dt), Z=aux.Z, U=None, lowest=(t_c, b_min),
         courant=2.0 * scene.rheology.viscosity_bound(scene) * dt / aux.dz**2, dt=dt,
