@@ -237,7 +237,7 @@ def test_a_window_of_a_few_cells_removes_the_interface_wiggle_from_the_derivativ
     # The plain b(0.3 s) derivative wiggles each time the interface crosses a cell: measured
     # 6.3% and 6.8% rms at nz = 50 and 100, at every nz alike (docs/derivatives.md). Averaged
     # over +-3 cells of travel it is measured 0.19% and 0.11% (b of the profile, 97 nodes) and
-    # 0.08% at nz = 100 (b of the momentum balance, 25 nodes). Bounds: the 1% for the
+    # 0.065% at nz = 100 (b of the momentum balance, every step). Bounds: the 1% for the
     # windowed derivative; 3% for the plain one, so that the test fails if the wiggle the window
     # removes is no longer there to remove (the test would then prove nothing). The window's bias
     # (0.13 half_width^2 b'') is measured 0.06 and 0.04 cell: bound 0.2 cell.
@@ -250,7 +250,7 @@ def test_a_window_of_a_few_cells_removes_the_interface_wiggle_from_the_derivativ
 
 def test_the_momentum_b_derivative_error_falls_with_the_grid():
     # b(0.3 s) of the momentum balance over +-1.5 cells of travel: the rms error of its nu
-    # derivative is measured 0.100%, 0.035%, 0.012% at nz = 100, 200, 400 (fitted order 1.45,
+    # derivative is measured 0.091%, 0.029%, 0.012% at nz = 100, 200, 400 (fitted order 1.48,
     # docs/derivatives.md); b of the profile over +-3 cells stalls at about 0.1% (order 0.11),
     # and so does the plain b at 6-9%. The test fails if the error stops falling: fitted order
     # >= 1 over nz = 50, 100, 200 (the bound), each below the 1%.
@@ -305,7 +305,7 @@ def test_the_momentum_window_is_exact_where_the_momentum_is_quadratic_in_time():
 def test_the_interface_near_the_stop_is_within_a_cell():
     # The last 2% of the default run (22 deg, nu = 5e-5), 39 times: b of the momentum balance
     # over +-1.5 cells of travel, against the same at nz = 800. Measured against nz = 1600:
-    # 0.77 and 0.37 cell at nz = 50 and 100 (the reconstruction's sample_b: 3.6 and 3.7 cells;
+    # 0.67 and 0.37 cell at nz = 50 and 100 (the reconstruction's sample_b: 3.6 and 3.7 cells;
     # docs/derivatives.md). Bounds: the one cell, and the error in cells falling with
     # the grid (order about 1.1 measured: nz = 100 below 0.7 times nz = 50).
     from jaxflow.observables import WindowedInterface

@@ -162,7 +162,7 @@ def test_readme_calibrate_commands(tmp_path, monkeypatch):
     assert record["parameters"]["delta_deg"] == pytest.approx(26.0, abs=0.5)
     assert (tmp_path / "results" / "calibration.png").exists()
     # and its grid check: with windows of b (its interface_window = 1.5) the fit moves
-    # by less than GRID_SHIFT_LIMIT sd at nz = 80 (0.33 sd in delta, 0.20 in nu measured; 3.4 in
+    # by less than GRID_SHIFT_LIMIT sd at nz = 80 (0.33 sd in delta, 0.24 in nu measured; 3.4 in
     # delta with b at the data times), so no grid warning
     assert record["grid_check"]["nz"] == 80
     assert all(abs(v) < GRID_SHIFT_LIMIT for v in record["grid_check"]["shift_in_sd"].values())
