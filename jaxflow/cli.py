@@ -11,10 +11,12 @@ an input or on another output, a device or a FIFO is refused, a symlink is writt
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
 import math
 import os
 import re
+import shutil
 import sys
 import tempfile
 import time
@@ -606,7 +608,13 @@ def compilation_cache():
     """Keep compiled programs between runs (JAX's persistent compilation cache), so that a second
     run of the same command compiles nothing: in $JAXFLOW_CACHE_DIR, else in the user's cache
     folder ($XDG_CACHE_HOME or ~/.cache, then jaxflow/xla); JAXFLOW_CACHE_DIR=off disables it. A
-    cache folder JAX was already given (JAX_COMPILATION_CACHE_DIR) is left as it is."""
+    cache folder JAX was already given (JAX_COMPILATION_CACHE_DIR) is left as it is.
+
+    A process writes its programs to a folder of its own (``.run-<pid>`` inside the cache folder,
+    holding links to the programs kept so far), and they join the kept ones, each by an atomic
+    rename, only when the process ends normally. A process that dies (jaxlib has aborted while
+    serialising a program: docs/warm_start.md), or two processes writing the same program at
+    once, leave nothing half-written or suspect for the next run."""
     import jax
 
     folder = os.environ.get(CACHE_ENV)
@@ -618,13 +626,55 @@ def compilation_cache():
         base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"),
                                                                  ".cache")
         folder = os.path.join(base, "jaxflow", "xla")
+    own = os.path.join(folder, f"{RUN_PREFIX}{os.getpid()}")
+    if jax.config.jax_compilation_cache_dir == own:
+        return folder  # a second command in this process
     try:
         os.makedirs(folder, exist_ok=True)
-    except OSError:
-        return None  # an unusable cache folder only costs compilation time
-    jax.config.update("jax_compilation_cache_dir", folder)
+        _clear_dead_runs(folder)
+        shutil.rmtree(own, ignore_errors=True)  # left by a dead process of the same pid
+        os.makedirs(own)
+        for entry in os.scandir(folder):
+            if entry.is_file():
+                os.link(entry.path, os.path.join(own, entry.name))
+    except OSError:  # an unusable cache folder only costs compilation time
+        shutil.rmtree(own, ignore_errors=True)
+        return None
+    atexit.register(_keep_programs, own, folder)
+    jax.config.update("jax_compilation_cache_dir", own)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
     return folder
+
+
+RUN_PREFIX = ".run-"  # a process's own cache folder: .run-<pid>
+
+
+def _keep_programs(own, folder):
+    """At a normal exit: this process's new programs join the kept ones (atomic renames)."""
+    for entry in os.scandir(own):
+        target = os.path.join(folder, entry.name)
+        if not os.path.exists(target):
+            os.replace(entry.path, target)
+    shutil.rmtree(own, ignore_errors=True)
+
+
+def _clear_dead_runs(folder):
+    """Remove the own folders of processes that died before keeping their programs."""
+    for entry in os.scandir(folder):
+        if entry.is_dir() and entry.name.startswith(RUN_PREFIX):
+            pid = entry.name[len(RUN_PREFIX):]
+            if pid.isdigit() and not _alive(int(pid)):
+                shutil.rmtree(entry.path, ignore_errors=True)
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def main(argv=None):

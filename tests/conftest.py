@@ -1,16 +1,18 @@
 """Strict numerics for every test: float64, and rank promotion raises (as in diffrax's tests).
 
-The suite's time goes mostly into XLA compilation, and many tests compile the same programs (a
-campaign's misfit, the figures' runs, the notebooks' and command-line subprocesses), so compiled
-programs are kept in JAX's persistent compilation cache inside pytest's own cache folder
-(``.pytest_cache``): identical programs compile once per checkout, whichever process asks.
+The tests keep no compiled programs between processes: JAX's persistent compilation cache is
+off, for the test processes and for the command lines and notebooks they start
+(``JAXFLOW_CACHE_DIR=off``). Writing to that cache (``executable.serialize()`` inside
+``compilation_cache.put_executable_and_time``) aborted a pytest-xdist worker now and then with
+jaxlib 0.10 on this CPU, and once the test run again on a fresh worker read a program from that
+cache which returned wrong numbers: ``constant_source_solution`` of test_exact_sources gave b(t)
+rising at a fifth of the true rate, at every one of its 1000 times, in a run where the same test
+had passed on every other occasion. Sharing the cache saved 7% of the time of
+test_cli.py + test_exact_sources.py (118 s against 127 s on two workers), not worth a wrong answer.
 
-Writing to that cache (``compilation_cache.put_executable_and_time``, in
-``executable.serialize()``) has aborted a pytest-xdist worker now and then with jaxlib 0.10 on
-this CPU (twice in CI and once in a local run, each time in another test, each of which passes
-on its own). A test whose worker crashes is therefore run once more, on a fresh worker, and
-reported as "rerun" (:func:`pytest_handlecrashitem`, the hook pytest-xdist provides for this); a
-second crash of the same test fails it. Only crashes are retried: a failed assertion never is.
+A test whose worker crashes is still run once more, on a fresh worker, and reported as "rerun"
+(:func:`pytest_handlecrashitem`, the hook pytest-xdist provides for this); a second crash of the
+same test fails it. Only crashes are retried: a failed assertion never is.
 """
 
 import os
@@ -24,9 +26,9 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
 def pytest_configure(config):
-    cache = str(config.cache.mkdir("jax-compilation-cache"))
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = cache  # for the subprocesses too
-    jax.config.update("jax_compilation_cache_dir", cache)
+    os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
+    os.environ["JAXFLOW_CACHE_DIR"] = "off"  # the command lines the tests start
+    jax.config.update("jax_compilation_cache_dir", None)
 
 
 CRASHED = set()  # tests whose worker crashed once (in the controlling process)

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from jaxflow import __version__
+from jaxflow import __version__, cli
 from jaxflow._provenance import shown
 from jaxflow.cli import main
 
@@ -52,24 +52,58 @@ def test_version_option():
     assert run.returncode == 0 and run.stdout.strip() == f"jaxflow {__version__}"
 
 
+def cache_env(tmp_path, setting):
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env["JAXFLOW_CACHE_DIR"] = str(tmp_path / "cache") if setting == "folder" else "off"
+    env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")
+    return env
+
+
 @pytest.mark.parametrize("setting", ["folder", "off"])
 def test_compiled_programs_are_kept_between_runs(tmp_path, setting):
     # The command line keeps JAX's compiled programs in JAXFLOW_CACHE_DIR (or the user's cache
-    # folder); "off" keeps none. (That a second run is faster is measured, not asserted:
-    # docs/warm_start.md.)
+    # folder), moved there from the process's own folder (.run-<pid>) when it ends; "off" keeps
+    # none. (That a second run is faster is measured, not asserted: docs/warm_start.md.)
     cache = tmp_path / "cache"
-    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-    env["JAXFLOW_CACHE_DIR"] = str(cache) if setting == "folder" else "off"
-    env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")
     run = subprocess.run([sys.executable, "-m", "jaxflow.cli", "simulate", "--nz", "20",
-                          "--quiet"], capture_output=True, text=True, timeout=300, env=env,
-                         cwd=tmp_path)
+                          "--quiet"], capture_output=True, text=True, timeout=300,
+                         env=cache_env(tmp_path, setting), cwd=tmp_path)
     assert run.returncode == 0, run.stderr
-    kept = list(cache.rglob("*")) if cache.exists() else []
+    kept = list(cache.iterdir()) if cache.exists() else []
     if setting == "folder":
-        assert kept
+        assert kept and all(p.is_file() for p in kept)  # programs only, no .run-<pid> left
     else:
         assert not kept and not (tmp_path / "xdg").exists()
+
+
+COMPILES = """
+import os, sys
+import jax
+from jaxflow import cli
+assert cli.compilation_cache() is not None
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.jit(lambda x: x + 1.0)(1.0).block_until_ready()
+assert os.listdir(jax.config.jax_compilation_cache_dir)  # written to the process's own folder
+if sys.argv[1] == "dies":
+    os._exit(3)  # as a crash inside jaxlib would: no exit handlers run
+"""
+
+
+def test_a_process_that_dies_keeps_no_programs(tmp_path):
+    # A process killed while writing a program (docs/warm_start.md) must not hand it to the next
+    # run: its programs stay in its own folder .run-<pid>, which the next run removes, and the
+    # next run, ending normally, keeps the program it compiled itself.
+    cache, env = tmp_path / "cache", cache_env(tmp_path, "folder")
+    died = subprocess.run([sys.executable, "-c", COMPILES, "dies"], env=env, timeout=300,
+                          capture_output=True, text=True)
+    assert died.returncode == 3, died.stderr
+    left = list(cache.iterdir())
+    assert len(left) == 1 and left[0].is_dir() and left[0].name.startswith(cli.RUN_PREFIX)
+    ended = subprocess.run([sys.executable, "-c", COMPILES, "ends"], env=env, timeout=300,
+                           capture_output=True, text=True)
+    assert ended.returncode == 0, ended.stderr
+    kept = list(cache.iterdir())
+    assert kept and all(p.is_file() for p in kept)
 
 
 def test_options_that_do_not_apply_and_a_layer_that_never_stops_are_said(tmp_path, capsys):
