@@ -643,6 +643,9 @@ def compilation_cache():
     atexit.register(_keep_programs, own, folder)
     jax.config.update("jax_compilation_cache_dir", own)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+    # JAX would otherwise put GPU tuning caches inside the cache folder and the folder's path
+    # into every program's key, so that no run would find another's programs
+    jax.config.update("jax_persistent_cache_enable_xla_caches", "none")
     return folder
 
 

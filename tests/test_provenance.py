@@ -65,15 +65,20 @@ def test_compiled_programs_are_kept_between_runs(tmp_path, setting):
     # folder), moved there from the process's own folder (.run-<pid>) when it ends; "off" keeps
     # none. (That a second run is faster is measured, not asserted: docs/warm_start.md.)
     cache = tmp_path / "cache"
-    run = subprocess.run([sys.executable, "-m", "jaxflow.cli", "simulate", "--nz", "20",
-                          "--quiet"], capture_output=True, text=True, timeout=300,
-                         env=cache_env(tmp_path, setting), cwd=tmp_path)
-    assert run.returncode == 0, run.stderr
-    kept = list(cache.iterdir()) if cache.exists() else []
+    kept = []
+    for _ in range(2 if setting == "folder" else 1):
+        run = subprocess.run([sys.executable, "-m", "jaxflow.cli", "simulate", "--nz", "20",
+                              "--quiet"], capture_output=True, text=True, timeout=300,
+                             env=cache_env(tmp_path, setting), cwd=tmp_path)
+        assert run.returncode == 0, run.stderr
+        kept.append(sorted(cache.iterdir()) if cache.exists() else [])
     if setting == "folder":
-        assert kept and all(p.is_file() for p in kept)  # programs only, no .run-<pid> left
+        assert kept[0] and all(p.is_file() for p in kept[0])  # programs only, no .run-<pid>
+        # the second run found every program it needed: it compiled none (a key that held the
+        # process's own folder, as JAX's GPU tuning caches put there, would compile anew)
+        assert kept[1] == kept[0]
     else:
-        assert not kept and not (tmp_path / "xdg").exists()
+        assert not kept[0] and not (tmp_path / "xdg").exists()
 
 
 COMPILES = """
