@@ -34,10 +34,14 @@ NOTE = (  # the persistent cache's known hazard, for users
     '(`executable.serialize()`) or reading one back (`deserialize_executable`) has killed the'
     ' process now and then ("Fatal Python error: Aborted" or "Segmentation fault", with '
     '`jax/_src/compilation_cache.py` in the traceback): one to two times per run of the test '
-    "suite (618 tests) in this project's CI and local runs, each time in another test that "
-    'passes on its own. The tests run such a test again (`tests/conftest.py`). If a command '
-    'of yours dies that way, run it again, or set JAXFLOW_CACHE_DIR=off to compile in memory '
-    'only.'
+    "suite (about 620 tests, two workers sharing one cache) in this project's CI and local "
+    'runs. Once, a test run again after such a crash read from the shared cache a program that '
+    'returned wrong numbers. Since then a process writes its programs to a folder of its own '
+    '(`.run-<pid>` in the cache folder), and they join the kept ones, each by an atomic rename,'
+    ' only when the process ends normally (`jaxflow.cli.compilation_cache`; '
+    '`tests/test_provenance.py` kills a process to check it), and the tests use no cache at '
+    'all (`tests/conftest.py`). If a command of yours dies that way, run it again; '
+    'JAXFLOW_CACHE_DIR=off compiles in memory only.'
 )
 
 
