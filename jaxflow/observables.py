@@ -479,9 +479,16 @@ class AtTimes:
 
     times: tuple
     field: str
+    #: True for an observation a scheme with time steps forms from M after every step
+    #: (:meth:`WindowedInterface.of_steps`) rather than at :meth:`nodes`
+    stepwise = False
 
     def of_block(self, block: Block):
         raise NotImplementedError
+
+    def reach(self):
+        """The latest time [s] the run must reach for this observation."""
+        return float(max(self.times, default=0.0))
 
     def nodes(self):
         """The times [s] the driver evaluates ``of_block`` at (the observation's own times)."""
@@ -617,10 +624,7 @@ class WindowedInterface(Interface):
         # interpolated linearly
         tent = jnp.maximum(1.0 - jnp.abs(mid - jnp.asarray(t, dtype)[:, None]) / dt, 0.0)
         c = jnp.where(jnp.any(c > 0.0, axis=1, keepdims=True), c, tent)
-        S = scene.source_at(mid, 0.0)
-        ok = S != 0.0
-        b_k = scene.h + (M[k + 1] - M[k]) / (jnp.where(ok, S, 1.0) * dt)
-        b_k = jnp.clip(jnp.where(ok, b_k, scene.h), 0.0, scene.h)
+        b_k = from_balance(scene, M[k + 1] - M[k], scene.source_at(mid, 0.0), dt)
         b = jnp.sum(c * b_k, axis=1) / jnp.sum(c, axis=1)
         return jnp.where(jnp.asarray(half > 0.0), b, scene.b0)
 
@@ -650,10 +654,16 @@ class WindowedInterface(Interface):
         S = scene.source_at(jnp.asarray(mid, dtype), 0.0)
         empty = span <= 0.0
         step = jnp.asarray(np.where(empty, 1.0, span), dtype)
-        ok = S != 0.0
-        b_k = scene.h + (M[:, 1:] - M[:, :-1]) / (jnp.where(ok, S, 1.0) * step)
-        b = jnp.clip(jnp.where(ok, b_k, scene.h), 0.0, scene.h) @ jnp.asarray(c, dtype)
+        b = from_balance(scene, M[:, 1:] - M[:, :-1], S, step) @ jnp.asarray(c, dtype)
         return jnp.where(jnp.asarray(empty[:, 0]), scene.b0, b)
+
+
+def from_balance(scene, dM, S, span):
+    """b [m] over a span [s] from the momentum balance dM/dt = -S (h - b): h + dM / (S span),
+    clipped to [0, h]; h where S = 0."""
+    ok = S != 0.0
+    b = scene.h + dM / (jnp.where(ok, S, 1.0) * span)
+    return jnp.clip(jnp.where(ok, b, scene.h), 0.0, scene.h)
 
 
 def requests(plan):

@@ -311,7 +311,7 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
     observe = tuple(dataclasses.replace(r, times=checked(r.times, f"{r.field} time"))
                     for r in observe)
     # a window of b around a time near t_end needs the run past it (observables.WindowedInterface)
-    t_end = max([t_end, *(r.reach() for r in observe if hasattr(r, "reach"))])
+    t_end = max([t_end, *(r.reach() for r in observe)])
     return module.make_plan(scene, Settings(
         scheme=chosen, reason=reason, nz=nz, courant=courant,
         courant_given=given["courant"] is not None, stepping=stepping, dtype=dtype,

@@ -416,7 +416,7 @@ def _run(scene, plan):
     # constant in depth): the lowest interface (track_lowest; from b of every step otherwise)
     # and the windows of the momentum mean (observables.WindowedInterface.of_steps)
     everything = requests(plan)
-    windows = tuple(r for r in everything if getattr(r, "stepwise", False))
+    windows = tuple(r for r in everything if r.stepwise)
     if windows and scene.source.depth_dependent:
         raise ValueError("WindowedInterface: method = 'momentum' needs a source constant in "
                          "depth (the balance dM/dt = -S (h - b)); use method = 'profile'")
