@@ -312,7 +312,14 @@ def lowest_of_balance(b, dt, span, fallback, iterations=4):
     that out: the derivative of b_min is 2.5-8 times closer to the model's than with the
     reconstructed b, but does not converge with the grid either, and t_c, at the vertex of a
     curve that moves by a thousandth of a cell over ten steps, is no better
-    (``docs/derivatives.md``).
+    (``docs/derivatives.md``). Nor does a wide window cure it: a weighted cubic fit over the
+    time the interface takes to rise 1.5 cells from its lowest point (its width and vertex
+    solved together, then differentiated implicitly) cut the rms error of d t_c/d nu at
+    nz = 200 and 400 from 73 and 43% to 31 and 26%, and of d b_min/d nu from 3.1 and 1.6% to
+    2.2 and 1.1%, and converged no better. The samples themselves carry the defect: at nz = 100
+    b_min passes the face at 3.0 mm between nu = 5.06e-5 and 5.067e-5 m^2/s, and there the
+    derivative of every such estimate jumps (by a factor 2 for the cubic fit) — the cells the
+    lowest interface stops in change, and with them the discrete trajectory after it.
 
     t_c is the vertex of the weighted quadratic fit (:func:`_quadratic_fit`) over +-``span``
     steps around it, found by the chord method from the lowest sample and differentiated
