@@ -393,7 +393,7 @@ def _while_blocks(block, done, held, carry, n_blocks, shapes, dtype):
         jnp.zeros((n_blocks, *shape), dtype) for shape in shapes)))
     (U, state, i), bufs = carry
     ran = jnp.arange(n_blocks) < i
-    return (state, bufs), tuple(jnp.where(ran[:, None], r, h)
+    return (state, bufs), tuple(jnp.where(ran.reshape((-1,) + (1,) * (r.ndim - 1)), r, h)
                                 for r, h in zip(rec, held(U, state), strict=True))
 
 
@@ -639,7 +639,14 @@ def _run(scene, plan):
 
         def write(bufs):  # outside the conditionals, so that buffers update in place
             return tuple(masked(m, v, buf) for m, v, buf in zip(inside, values, bufs, strict=True))
-        return (core, jax.lax.cond(holds, write, lambda b: b, bufs)), b
+        return (core, jax.lax.cond(holds, write, lambda b: b, bufs)), pack(b)
+
+    # b and M / h of every step (the lowest interface) travel as one array (2, K) per block:
+    # two outputs per block cost the forward run 8% more (bench, nz = 200)
+    packed = stepwise and per_block == K
+
+    def pack(rows):
+        return (jnp.stack(rows),) if packed else rows
 
     U0 = scene.initial_velocity(aux.Z)
     # A flowing layer thinner than half a cell leaves every sampled U^0 at 0: at rest from t = 0
@@ -653,8 +660,11 @@ def _run(scene, plan):
     if plan.adjoint == "reverse":
         ((_, state, _), bufs), b = jax.lax.scan(block, carry, None, length=n_blocks)
     else:
-        (state, bufs), b = _while_blocks(block, done, held, carry, n_blocks,
-                                         ((per_block,), (K,))[:1 + stepwise], dtype)
+        (state, bufs), b = _while_blocks(
+            block, done, lambda U, state: pack(held(U, state)), carry, n_blocks,
+            ((2, K),) if packed else ((per_block,), (K,))[:1 + stepwise], dtype)
+    if packed:
+        b = (b[0][:, 0], b[0][:, 1])
 
     def stop(state, dt):
         """The stop refined by the fit over the window kept at the stop's step (once per run)."""
