@@ -644,8 +644,12 @@ def compilation_cache():
     jax.config.update("jax_compilation_cache_dir", own)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
     # JAX would otherwise put GPU tuning caches inside the cache folder and the folder's path
-    # into every program's key, so that no run would find another's programs
-    jax.config.update("jax_persistent_cache_enable_xla_caches", "none")
+    # into every program's key, so that no run would find another's programs (JAX releases
+    # without the option have no such caches either)
+    try:
+        jax.config.update("jax_persistent_cache_enable_xla_caches", "none")
+    except AttributeError:
+        pass
     return folder
 
 
@@ -653,11 +657,15 @@ RUN_PREFIX = ".run-"  # a process's own cache folder: .run-<pid>
 
 
 def _keep_programs(own, folder):
-    """At a normal exit: this process's new programs join the kept ones (atomic renames)."""
-    for entry in os.scandir(own):
-        target = os.path.join(folder, entry.name)
-        if not os.path.exists(target):
-            os.replace(entry.path, target)
+    """At a normal exit: this process's new programs join the kept ones (atomic renames); a
+    folder gone or unwritable meanwhile only costs the next run its compilation."""
+    try:
+        for entry in os.scandir(own):
+            target = os.path.join(folder, entry.name)
+            if not os.path.exists(target):
+                os.replace(entry.path, target)
+    except OSError:
+        pass
     shutil.rmtree(own, ignore_errors=True)
 
 
