@@ -10,7 +10,10 @@ rising at a fifth of the true rate, at every one of its 1000 times, in a run whe
 had passed on every other occasion. Sharing the cache saved 7% of the time of
 test_cli.py + test_exact_sources.py (118 s against 127 s on two workers), not worth a wrong answer.
 
-A test whose worker crashes is still run once more, on a fresh worker, and reported as "rerun"
+jaxlib 0.10 also crashes here without any cache: in the first CI-style run with the cache off,
+two workers died inside XLA's compilation (``backend_compile_and_load``; a segmentation fault
+compiling moving_interface.solve, an abort in test_projection's solve_jvp test). A test whose
+worker crashes is therefore still run once more, on a fresh worker, and reported as "rerun"
 (:func:`pytest_handlecrashitem`, the hook pytest-xdist provides for this); a second crash of the
 same test fails it. Only crashes are retried: a failed assertion never is.
 """
