@@ -670,7 +670,10 @@ def _keep_programs(own, folder):
 
 
 def _clear_dead_runs(folder):
-    """Remove the own folders of processes that died before keeping their programs."""
+    """Remove the own folders of processes that died before keeping their programs (POSIX only:
+    elsewhere os.kill(pid, 0) would signal the process, not probe it)."""
+    if os.name != "posix":
+        return
     for entry in os.scandir(folder):
         if entry.is_dir() and entry.name.startswith(RUN_PREFIX):
             pid = entry.name[len(RUN_PREFIX):]
@@ -680,11 +683,11 @@ def _clear_dead_runs(folder):
 
 def _alive(pid):
     try:
-        os.kill(pid, 0)
+        os.kill(pid, 0)  # signal 0: a probe
     except ProcessLookupError:
         return False
-    except PermissionError:
-        return True
+    except PermissionError:  # alive, another user's
+        pass
     return True
 
 
