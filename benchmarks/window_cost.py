@@ -3,7 +3,9 @@
 The campaign `calibration/twin_constant.toml` (198 observations, 3 slopes, nz = 100) is compared
 with b at the data times (`interface_window = 0`), with b of the momentum balance averaged over
 +-1.5 cells of interface travel (its own setting: the projection scheme forms the mean from
-M = int U dZ after every step, `observables.WindowedInterface.of_steps`), and with the mean of
+M = int U dZ after every step, `observables.WindowedInterface.of_steps`, each width chosen by
+the model's b as it runs; and, to measure what that choice costs, with the widths of the data's
+speed and curvature), and with the mean of
 the reconstructed b over the same windows (`method = "profile"`, at 25 and 97 nodes per window,
 `WindowedInterface.points`). For each, one forward-mode Jacobian of the residuals (what
 Gauss-Newton, `grid_check` and `design` use, and what the sampler's gradient costs about) and one
@@ -39,22 +41,29 @@ TRUTH = (5e-5, 26.0)
 
 
 def variants():
-    """(label, window cells, method or None, nodes or None) of each variant."""
+    """(label, window cells, method or None, nodes or None) of each variant; method "data":
+    the momentum mean with the widths of the data's speed and curvature (the campaign's rule
+    for the profile's mean), the others as the campaign sets them (momentum: the widths chosen
+    by the model's own b as it runs)."""
     return [("b at the data times", 0.0, None, None),
-            ("+-1.5 cells, momentum, every step", 1.5, "momentum", None)] + [
+            ("+-1.5 cells, momentum, every step, widths from the model", 1.5, "momentum", None),
+            ("+-1.5 cells, momentum, every step, widths from the data", 1.5, "data", None)] + [
         (f"+-1.5 cells, profile, {n} nodes", 1.5, "profile", n) for n in NODES]
 
 
 def misfit_of(campaign, cells, method, nodes):
     """The campaign's Misfit with ``interface_window = cells``, its windows of ``method`` (and
-    ``nodes`` nodes)."""
+    ``nodes`` nodes; "profile" and "data" with the widths of the data's speed and curvature)."""
     misfit = Misfit(dataclasses.replace(campaign, interface_window=cells))
-    if method is None:
+    if method in (None, "momentum"):
         return misfit
     for g in misfit.groups:
         plan = g["plan"]
-        observe = tuple(dataclasses.replace(o, method=method, points=nodes)
-                        if isinstance(o, WindowedInterface) else o for o in plan.observe)
+        observe = tuple(dataclasses.replace(
+            o, method="momentum" if method == "data" else method,
+            points=nodes if method == "profile" else o.points, travel=0.0, bias=float("inf"),
+            half_width=misfit._window_widths(g["interface"], o.times))
+            if isinstance(o, WindowedInterface) else o for o in plan.observe)
         g["plan"] = dataclasses.replace(plan, observe=observe)
     return misfit
 

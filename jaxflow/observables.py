@@ -282,14 +282,21 @@ def lowest_interface(t, b):
 def _quadratic_fit(r, samples, span):
     """(c0, c1, c2): the least-squares quadratic c0 + c1 x + c2 x^2 in x = (s - r) / span through
     ``samples`` at s = 0, 1, ..., with weights (1 - x^2)^2 on |x| < 1 (zero with their slope at
-    both ends), by Cramer's rule on the normal equations."""
+    both ends)."""
     x = (jnp.arange(samples.shape[0], dtype=samples.dtype) - r) / span
     x2 = x * x
-    w = jnp.where(x2 < 1.0, (1.0 - x2) ** 2, 0.0)
-    terms = jnp.stack([w, w * x, w * x2, w * x2 * x, w * x2 * x2, w * samples, w * x * samples,
-                       w * x2 * samples])
+    return _weighted_quadratic(x, jnp.where(x2 < 1.0, (1.0 - x2) ** 2, 0.0), samples)
+
+
+def _weighted_quadratic(x, w, y):
+    """(c0, c1, c2): the least-squares quadratic c0 + c1 x + c2 x^2 through y at x with weights
+    w, along the last axis, by Cramer's rule on the normal equations."""
+    x2 = x * x
+    terms = jnp.stack([w, w * x, w * x2, w * x2 * x, w * x2 * x2, w * y, w * x * y, w * x2 * y],
+                      axis=-2)
     # one product with a vector of ones: on the CPU, far faster than eight reductions
-    s0, s1, s2, s3, s4, y0, y1, y2 = terms @ jnp.ones(samples.shape[0], samples.dtype)
+    sums = terms @ jnp.ones(y.shape[-1], y.dtype)
+    s0, s1, s2, s3, s4, y0, y1, y2 = (sums[..., i] for i in range(8))
     det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
     c0 = y0 * (s2 * s4 - s3 * s3) - s1 * (y1 * s4 - s3 * y2) + s2 * (y1 * s3 - s2 * y2)
     c1 = s0 * (y1 * s4 - s3 * y2) - y0 * (s1 * s4 - s3 * s2) + s2 * (s1 * y2 - y1 * s2)
@@ -523,6 +530,13 @@ class Interface(AtTimes):
 
 
 HANN_VARIANCE = 1.0 / 3.0 - 2.0 / math.pi**2  # of WindowedInterface's weight cos^2(pi x / 2)
+#: WindowedInterface(travel > 0): iterations of the half-widths from the model's b; each fits b'
+#: and b'' over a window (the first: half_width) ...
+MODEL_WIDTH_ITERATIONS = 2
+#: ... over FIT_SPAN times the width the last one chose: a fit over the width itself made the
+#: widths, and with them the misfit, rough at relative parameter steps below 1e-3 (the Taylor
+#: remainder of tests/test_calibration.py fell with order 1.4 instead of 2 at nz = 20)
+FIT_SPAN = 4.0
 #: WindowedInterface's nodes per window, by method (measured: docs/derivatives.md)
 WINDOW_POINTS = {"momentum": 25, "profile": 97}
 
@@ -550,11 +564,23 @@ class WindowedInterface(Interface):
       pointwise reconstruction), and it stays within a fraction of a cell up to the stop
       (``docs/derivatives.md``). The projection scheme sums over every step in the window
       (:meth:`of_steps`, from M after each step, one number per step that the driver keeps
-      anyway), so it takes no nodes and costs a Jacobian 1.8 times that of b at the data times
-      (``docs/window_cost.md``); the exact scheme sums over :meth:`nodes`. Sources varying in
+      anyway), so it takes no nodes; each time gathers the steps of its widest window (the
+      Jacobian of the twin campaign: 1.7 times that of b at the data times with widths as
+      given, 18.5 times with widths from the model within a quarter of each curve's span,
+      ``docs/window_cost.md``); the exact scheme sums over :meth:`nodes`. Sources varying in
       depth (side walls) are refused; with a source varying in time, S must keep away from 0
       within each window.
     * ``"profile"``: the mean of the plan's reconstruction of b from U at the nodes (any source).
+
+    ``travel`` [m] (>= 0, momentum only) > 0 lets the model choose each half-width from its own
+    b(t) (:meth:`_model_widths`): ``travel`` of interface travel each side where b moves,
+    narrowed where b turns so that the smoothing bias stays below ``bias`` [m] (one, or one per
+    time; default inf), within ``half_width``, which is then the widest a window may be
+    (scheme 'projection' only: the exact scheme's b has no wiggle to average and is refused a
+    width it cannot choose). Widths from the model need no estimate of the interface's speed
+    and follow it as the parameters move, smoothly: d b(0.3 s)/d nu at 1.5 cells (22 deg,
+    nu = 5e-5) is 0.27, 0.098, 0.031% from the smooth reference at nz = 50, 100, 200, as
+    with the width fixed at the measured speed (``docs/derivatives.md``).
 
     ``half_width`` [s] (> 0; one for all times or one per time), ``points``: nodes per window
     (odd, >= 5; default :data:`WINDOW_POINTS` of the method; the projection scheme's momentum
@@ -562,15 +588,16 @@ class WindowedInterface(Interface):
     mean needs the nodes to resolve that: 1.0% error on d b(0.3 s)/d nu with 25 nodes, 0.31%
     with 49, 0.09% with 97 at nz = 200 (``docs/derivatives.md``). The window is shortened to fit
     in t >= 0 (at t = 0 it is b0, exact); a plan runs on to the end of the last window
-    (:meth:`reach`). Choose the width from the interface's speed: ``benchmarks/derivatives.py``
-    uses 1.5 and 3 cells of travel, a campaign's ``interface_window = N`` uses N (default 0:
-    none), each window capped where b turns so that its smoothing bias stays a tenth of the
+    (:meth:`reach`). ``benchmarks/derivatives.py`` uses 1.5 and 3 cells of travel; a
+    campaign's ``interface_window = N`` uses ``travel`` = N cells with ``bias`` a tenth of each
     point's sigma.
     """
 
     half_width: float | tuple = 0.0
     points: int | None = None
     method: str = "momentum"
+    travel: float = 0.0
+    bias: float | tuple = math.inf
 
     def _offsets(self):
         x = np.linspace(-1.0, 1.0, self.points)
@@ -596,6 +623,19 @@ class WindowedInterface(Interface):
         if not (isinstance(self.points, int) and self.points >= 5 and self.points % 2 == 1):
             raise ValueError(f"WindowedInterface: points = {self.points!r}; valid: an odd "
                              "integer >= 5")
+        if not (isinstance(self.travel, (int, float)) and 0.0 <= self.travel < np.inf):
+            raise ValueError(f"WindowedInterface: travel = {self.travel!r} m; valid range "
+                             "0 <= travel < inf (0: the half-widths as given)")
+        if self.travel > 0.0 and self.method != "momentum":
+            raise ValueError("WindowedInterface: travel > 0 (half-widths from the model's own "
+                             f"interface) needs method = 'momentum', not {self.method!r}")
+        biases = np.atleast_1d(np.asarray(self.bias, dtype=object))
+        for v in biases:
+            if not (isinstance(v, (int, float)) and v > 0.0):
+                raise ValueError(f"WindowedInterface: bias = {v!r} m; valid range 0 < bias <= inf")
+        if biases.size not in (1, len(self.times)):
+            raise ValueError(f"WindowedInterface: {biases.size} biases for {len(self.times)} "
+                             "times; give one, or one per time")
 
     @property
     def stepwise(self):
@@ -624,16 +664,52 @@ class WindowedInterface(Interface):
         k0 = jnp.clip(jnp.floor(jnp.asarray(t - half, dtype) / dt), 0, n - G).astype(jnp.int32)
         k = k0[:, None] + jnp.arange(G, dtype=jnp.int32)[None]  # (times, G) steps k -> k + 1
         mid = (k.astype(dtype) + 0.5) * dt
-        x = (mid - jnp.asarray(t, dtype)[:, None]) / jnp.asarray(np.where(half > 0, half, 1.0),
-                                                                 dtype)[:, None]
-        c = jnp.where(jnp.abs(x) < 1.0, jnp.cos(0.5 * jnp.pi * x) ** 2, 0.0)
+        offset = mid - jnp.asarray(t, dtype)[:, None]
+        b_k = from_balance(scene, M[k + 1] - M[k], scene.source_at(mid, 0.0), dt)
         # a window that holds no midpoint (narrower than a step): b of the two steps around t,
         # interpolated linearly
-        tent = jnp.maximum(1.0 - jnp.abs(mid - jnp.asarray(t, dtype)[:, None]) / dt, 0.0)
-        c = jnp.where(jnp.any(c > 0.0, axis=1, keepdims=True), c, tent)
-        b_k = from_balance(scene, M[k + 1] - M[k], scene.source_at(mid, 0.0), dt)
+        tent = jnp.maximum(1.0 - jnp.abs(offset) / dt, 0.0)
+
+        def weights(width):
+            x = offset / width[:, None]
+            c = jnp.where(jnp.abs(x) < 1.0, jnp.cos(0.5 * jnp.pi * x) ** 2, 0.0)
+            return x, jnp.where(jnp.any(c > 0.0, axis=1, keepdims=True), c, tent)
+
+        width = jnp.asarray(np.where(half > 0, half, 1.0), dtype)
+        if self.travel > 0.0:
+            width = self._model_widths(width, weights, b_k, dt)
+        c = weights(width)[1]
         b = jnp.sum(c * b_k, axis=1) / jnp.sum(c, axis=1)
         return jnp.where(jnp.asarray(half > 0.0), b, scene.b0)
+
+    def _model_widths(self, widest, weights, b_k, dt):
+        """Half-widths [s] from the model's own interface (``travel`` > 0): the w that gives
+        1/w^2 = (b'/travel)^2 + HANN_VARIANCE |b''| / (2 bias) + 1/w_max^2, w_max =
+        ``half_width``, with b' and b'' of the weighted least-squares quadratic through the b_k
+        over a window (first w_max, then FIT_SPAN w of the last iterate, within w_max;
+        MODEL_WIDTH_ITERATIONS in all). The first term makes the window ``travel`` each side
+        where b moves, the second keeps its smoothing bias, HANN_VARIANCE w^2 b''/2, below
+        ``bias`` where b turns; as a sum of squares, smooth in b' and b'' (|b''| as
+        sqrt(b''^2 + e^2), e a thousandth of the curvature whose cap is w_max), it makes the
+        widths, and the means, differentiable functions of the parameters: the widths follow
+        the run, not the data. Each width is then sqrt(w^2 + (3 dt)^2), so that a window spans
+        at least six steps, with w_max^2 - (3 dt)^2 in place of w_max^2 above so that it stays
+        within ``half_width``."""
+        dtype = b_k.dtype
+        inverse_bias = 1.0 / (np.asarray(self.bias, float) * np.ones(len(self.times)))
+        cap = 0.5 * HANN_VARIANCE * jnp.asarray(inverse_bias, dtype)  # [1/(m s^2)]
+        least = (3.0 * dt) ** 2
+        floor = 1.0 / jnp.maximum(widest**2 - least, 0.01 * widest**2)
+        e = 1e-3 * floor / jnp.where(cap > 0.0, cap, 1.0)  # a curvature [m/s^2] of no effect
+        span = widest  # of the fit
+        for _ in range(MODEL_WIDTH_ITERATIONS):
+            x, c = weights(span)
+            _, c1, c2 = _weighted_quadratic(x, c, b_k)
+            speed, curvature = c1 / span, 2.0 * c2 / span**2
+            inverse = ((speed / self.travel) ** 2 + cap * jnp.sqrt(curvature**2 + e**2) + floor)
+            width = jnp.sqrt(1.0 / inverse + least)
+            span = 1.0 / jnp.sqrt(1.0 / (FIT_SPAN * width) ** 2 + 1.0 / widest**2)
+        return width
 
     def of_block(self, block):
         if self.method == "profile":
@@ -650,6 +726,10 @@ class WindowedInterface(Interface):
         if scene is None or scene.source.depth_dependent:
             raise ValueError("WindowedInterface: method = 'momentum' needs a source constant in "
                              "depth (the balance dM/dt = -S (h - b)); use method = 'profile'")
+        if self.travel > 0.0:
+            raise ValueError(f"WindowedInterface: travel = {self.travel!r} m needs the steps of "
+                             "scheme 'projection'; valid here: travel = 0 (the half-widths "
+                             "as given)")
         nodes, _ = self._offsets()
         span = np.diff(nodes, axis=1)  # (times, points - 1), 0 where the window is empty (t = 0)
         mid = 0.5 * (nodes[:, 1:] + nodes[:, :-1])

@@ -260,66 +260,25 @@ def test_the_shipped_data_sets_load():
     shutil.rmtree(ROOT / "data" / "lusso2017" / "__pycache__", ignore_errors=True)
 
 
-def test_interface_window_widths_follow_the_data_and_bad_values_are_refused(tmp_path, capsys):
-    # The half-widths are interface_window cells of travel at the data's own speed: the b data of
-    # the synthetic twin rise by about 7.6 mm in 0.78 s at 22 deg, so at nz = 20 (1 mm cells) three
-    # cells are a few tenths of a second at most and never more than a quarter of the curve's span.
+def test_interface_windows_are_chosen_by_the_model_and_bad_values_are_refused(tmp_path):
+    # With friction alone a window of b is interface_window cells of the model's own travel
+    # (observables.WindowedInterface, travel = N dZ, its widths chosen as the model runs: tested
+    # in tests/test_derivatives.py), its smoothing bias within a tenth of the point's sigma, and
+    # never wider than a quarter of the curve's time span. The default is 1.5 cells; with a
+    # front (a source varying in time) 0, b at the data times.
     text = CAMPAIGN.replace("nz = 20\n", "nz = 20\ninterface_window = 3\n")
     m = Misfit(load_campaign(campaign_file(tmp_path, text)))
     for g in m.groups:
         (obs,) = g["plan"].observe
-        t = np.asarray(obs.times)
         o = g["interface"][0]
         span = float(np.max(o.t) - np.min(o.t))
-        widths = np.asarray(obs.half_width)
-        assert widths.shape == t.shape and np.all(widths > 0) and np.all(widths <= 0.25 * span)
-        speed = 3 * 0.02 / 20 / widths  # the speed each width was set from (where not capped)
-        uncapped = widths < 0.25 * span
-        observed = np.gradient(np.asarray(o.b), np.asarray(o.t))
-        # never wider than 3 cells at a third of the raw finite-difference speed (noisy data);
-        # narrower where the smoothing-bias cap binds (the next test)
-        ratio = speed[uncapped] / np.maximum(np.abs(observed[uncapped]), 1e-12)
-        assert np.all(ratio > 1 / 3), ratio
+        assert obs.method == "momentum" and obs.travel == pytest.approx(3 * 0.02 / 20, rel=1e-15)
+        assert np.allclose(obs.bias, 0.1 * o.sigma, rtol=1e-15)
+        widest = np.asarray(obs.half_width)
+        assert widest.shape == (len(obs.times),) and np.all(widest <= 0.25 * span)
+    assert load_campaign(campaign_file(tmp_path)).interface_window == 1.5
+    front = CAMPAIGN.replace("nz = 20\n", "nz = 20\n[fixed]\nfront_amplitude = 0.0\n")
+    assert load_campaign(campaign_file(tmp_path, front)).interface_window == 0.0
     bad = CAMPAIGN.replace("nz = 20\n", "nz = 20\ninterface_window = -1\n")
     with pytest.raises(ValueError, match=r"interface_window = -1 in \[campaign\] is out of range"):
         load_campaign(campaign_file(tmp_path, bad))
-
-
-def test_interface_windows_bias_b_by_at_most_a_tenth_of_sigma_where_it_turns(tmp_path):
-    # b data on an exact parabola b = 4 mm + c (t - 0.31 s)^2 (no noise): near the vertex the
-    # interface hardly travels, and 3 cells of travel would be a window across the turn. Each
-    # window's bias, the Hann-weighted mean of the parabola over it less b(t) (integrated here
-    # numerically, independent of the model's constant), must stay within a tenth of sigma,
-    # and reach it where the cap binds (the vertex); away from it, where 3 cells of travel take
-    # less time, the width is 3 dZ over the local slope (exact for a parabola: a symmetric
-    # five-point line). Tolerances: 1e-6 relative (the numerical integral on 20001 nodes, the
-    # round-off of the line fits).
-    c, sigma, nz = 0.02, 1e-4, 200
-    t = 0.02 * np.arange(1, 36)  # evenly spaced (a rounded spacing would tilt the 5-point line)
-    b = 0.004 + c * (t - 0.31) ** 2
-    folder = tmp_path / "parabola"
-    folder.mkdir()
-    rows = "".join(f"{a:.17g},{v:.17g}\n" for a, v in zip(t, b, strict=True))
-    (folder / "b.csv").write_text("t,b\n" + rows)
-    (folder / "manifest.toml").write_text(
-        '[dataset]\nname = "parabola"\nsource = "SYNTHETIC: an exact parabola (a test)"\n'
-        'synthetic = true\n[scene]\nh = 0.02\nb0 = 0.005\ninitial_profile = "linear"\n'
-        'alpha1 = 70.0\n[[interface]]\ntheta_deg = 22.0\nfile = "b.csv"\n'
-        f"sigma = {sigma}\n")
-    text = CAMPAIGN.replace("nz = 20\n", f"nz = {nz}\ninterface_window = 3\n")
-    m = Misfit(load_campaign(campaign_file(tmp_path, text, folder)))
-    (obs,) = m.groups[0]["plan"].observe
-    widths = np.asarray(obs.half_width)
-    x = np.linspace(-1.0, 1.0, 20001)
-    weight = np.cos(0.5 * np.pi * x) ** 2
-    bias = np.array([np.sum(weight * c * (tk + w * x - 0.31) ** 2) / weight.sum()
-                     - c * (tk - 0.31) ** 2 for tk, w in zip(t, widths, strict=True)])
-    assert np.all(bias <= 0.1 * sigma * (1 + 1e-6)), bias / sigma
-    vertex = np.argmin(np.abs(t - 0.31))
-    assert bias[vertex] >= 0.1 * sigma * (1 - 1e-6)
-    travel = 3 * 0.02 / nz / np.abs(2 * c * (t - 0.31))
-    capped = np.sqrt(0.2 * sigma / (0.1307 * 2 * c))  # the bias cap, 3 digits of the variance
-    inside = np.arange(2, t.size - 2)  # the five nearest points symmetric about the point
-    limited = inside[travel[inside] < 0.99 * capped]
-    assert limited.size >= 6  # both regimes occur on this curve
-    np.testing.assert_allclose(widths[limited], travel[limited], rtol=1e-6)

@@ -148,11 +148,12 @@ def test_the_lowest_interface_from_the_momentum_balance_has_a_closer_derivative(
     assert momentum < 0.5 * reconstructed, (momentum, reconstructed)
 
 
-def windowed_b_derivative_error(nz, cells=3.0, method="momentum", points=None):
+def windowed_b_derivative_error(nz, cells=3.0, method="momentum", points=None, model=False):
     """rms relative error of d b(0.3 s)/d nu over +-1.5 cells of interface travel, for b plain
     (sample_b) and averaged over a Hann window of +-``cells`` cells of travel
-    (observables.WindowedInterface, ``method``); the reference is the derivative of a cubic
-    fitted to 41 values. Returns (plain, windowed, windowed b - plain b at nu = NU in cells)."""
+    (observables.WindowedInterface, ``method``; ``model``: the widths chosen by the model's own
+    b, as a campaign's, within 0.15 s); the reference is the derivative of a cubic fitted to 41
+    values. Returns (plain, windowed, windowed b - plain b at nu = NU in cells)."""
     from jaxflow.observables import WindowedInterface
 
     scene = jf.Scene.from_degrees(22.0)
@@ -161,8 +162,11 @@ def windowed_b_derivative_error(nz, cells=3.0, method="momentum", points=None):
         return scene.replace(rheology=jf.ConstantViscosity(nu))
     dz = float(scene.h) / nz
     speed = 0.0098  # m/s: db/dt at 0.3 s (fitted to the records of an nz = 50..400 run)
-    obs = WindowedInterface((0.3,), "bw", half_width=cells * dz / speed, points=points,
-                            method=method)
+    if model:
+        obs = WindowedInterface((0.3,), "bw", half_width=0.15, travel=cells * dz)
+    else:
+        obs = WindowedInterface((0.3,), "bw", half_width=cells * dz / speed, points=points,
+                                method=method)
     plan = jf.plan(of(1.2 * NU), nz=nz, t_end=0.5, samples=(0.3,), observe=(obs,))
 
     def both(nu):
@@ -249,15 +253,17 @@ def test_a_window_of_a_few_cells_removes_the_interface_wiggle_from_the_derivativ
 
 
 def test_the_momentum_b_derivative_error_falls_with_the_grid():
-    # b(0.3 s) of the momentum balance over +-1.5 cells of travel: the rms error of its nu
-    # derivative is measured 0.091%, 0.029%, 0.012% at nz = 100, 200, 400 (fitted order 1.48,
+    # b(0.3 s) of the momentum balance over +-1.5 cells of travel, each width chosen by the
+    # model's own b (WindowedInterface(travel=...), a campaign's default): the rms error of its
+    # nu derivative is measured 0.27%, 0.098%, 0.031% at nz = 50, 100, 200 (0.22, 0.091, 0.029%
+    # with the width fixed at the measured speed, fitted order 1.48 to nz = 800,
     # docs/derivatives.md); b of the profile over +-3 cells stalls at about 0.1% (order 0.11),
     # and so does the plain b at 6-9%. The test fails if the error stops falling: fitted order
     # >= 1 over nz = 50, 100, 200 (the issue's bound), each below the issue's 1%.
     from jaxflow.convergence import fitted_order
 
     sizes = (50, 100, 200)
-    errors = [windowed_b_derivative_error(nz, cells=1.5)[1] for nz in sizes]
+    errors = [windowed_b_derivative_error(nz, cells=1.5, model=True)[1] for nz in sizes]
     assert max(errors) < 1e-2, errors
     order = fitted_order(np.asarray(sizes, float), np.asarray(errors))
     assert order >= 1.0, (order, errors)
@@ -326,6 +332,40 @@ def test_the_interface_near_the_stop_is_within_a_cell():
     cells = [np.max(np.abs(momentum_b(nz) - truth)) * nz / h for nz in (50, 100)]
     assert max(cells) < 1.0, cells
     assert cells[1] < 0.7 * cells[0], cells
+
+
+def test_the_model_chooses_each_window_from_its_own_b():
+    # M of every step made from an exact parabola b(t) = 4 mm + c (t - 0.31 s)^2 through the
+    # balance M_{k+1} - M_k = S dt (b(t_{k+1/2}) - h): the weighted quadratic fits of the
+    # width rule (WindowedInterface._model_widths) are then exact, and each window's mean less
+    # b(t) is its smoothing bias, HANN_VARIANCE w^2 b''/2 to (dt / w)^2 < 1e-5 relative. So the
+    # bias gives the width w each window took, against the rule's closed form 1/w^2 =
+    # (b'/travel)^2 + HANN_VARIANCE |b''| / (2 bias) + 1/(w_max^2 - (3 dt)^2), then
+    # w^2 + (3 dt)^2 (rtol 1e-4: the Riemann sum of the weight, the curvature's e of 1e-3 of
+    # the cap's, which here moves w by 1e-9). Where b moves the window is travel / |b'| wide,
+    # and it never biases b by more than ``bias``.
+    from jaxflow.observables import HANN_VARIANCE, WindowedInterface
+
+    scene = jf.Scene.from_degrees(22.0, 26.0)
+    h, S, c, dt = float(scene.h), float(scene.source_term), 0.02, 1e-5
+    mid = (np.arange(80000) + 0.5) * dt
+    M = np.concatenate([[0.0], np.cumsum(S * dt * (0.004 + c * (mid - 0.31) ** 2 - h))])
+    times = (0.05, 0.12, 0.2, 0.27, 0.31, 0.35, 0.45, 0.6)
+    travel, bias, widest = 1e-4, 1e-4, 0.15
+    obs = WindowedInterface(times, "w", half_width=widest, travel=travel, bias=bias)
+    with jax.enable_x64(True):
+        mean = np.asarray(obs.of_steps(jnp.asarray(M), dt, dt, scene))
+    t = np.asarray(times)
+    seen = mean - (0.004 + c * (t - 0.31) ** 2)
+    assert np.all(seen <= bias * (1 + 1e-4)), seen / bias
+    width = np.sqrt(2.0 * seen / (HANN_VARIANCE * 2.0 * c))
+    slope = 2.0 * c * (t - 0.31)
+    inverse = ((slope / travel) ** 2 + HANN_VARIANCE * 2.0 * c / (2.0 * bias)
+               + 1.0 / (np.minimum(widest, t) ** 2 - (3 * dt) ** 2))
+    np.testing.assert_allclose(width, np.sqrt(1.0 / inverse + (3 * dt) ** 2), rtol=1e-4)
+    moving = np.abs(slope) / travel > 10.0 * np.sqrt(HANN_VARIANCE * c / bias)
+    assert moving.sum() >= 3
+    np.testing.assert_allclose(width[moving], travel / np.abs(slope[moving]), rtol=0.02)
 
 
 def test_a_windowed_interface_is_the_weighted_mean_of_b():

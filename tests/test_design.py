@@ -109,38 +109,36 @@ def test_design_ranks_and_predicts_the_fit(table1, tmp_path):
     assert len(record["greedy"]) == 2 and record["greedy"][0] == record["ranking"][0]
     predicted = next(r for r in record["ranking"] if r["candidate"] == "b at 22")["predicted_sd"]
 
-    # the model's own values at the best fit, as data
+    # the model's own values at the best fit, as data: the residuals of the check's own campaign
+    # with b = 0 at the candidate's times (the same plans, so the same steps; b as the campaign
+    # compares it, with its default windows, whose widths follow the model, not the data)
     best = jnp.asarray([fit["parameters"][n] for n in campaign.names])
-    misfit = Misfit(campaign)
-    stops = np.asarray(misfit.residuals_physical(best)) * 0.1 + np.array([0.94, 1.3, 3.3])
-    b_at = Misfit(_only(campaign, candidates[0])).residuals_physical(best)
-    b = np.asarray(b_at) * 1e-4
     data = tmp_path / "data"
     data.mkdir()
-    (data / "b22.csv").write_text("t,b\n" + "".join(
-        f"{float(t)!r},{float(v)!r}\n" for t, v in zip(candidates[0].times, b, strict=True)))
-    (data / "manifest.toml").write_text(
-        '[dataset]\nname = "design check"\nsource = "SYNTHETIC: tests/test_design.py"\n'
-        "synthetic = true\n[scene]\nh = 0.02\nb0 = 0.005\n"
-        + "".join(f"[[stopping_time]]\ntheta_deg = {th}\nvalue = {float(v)!r}\nsigma = 0.1\n"
-                  for th, v in zip((19.0, 22.0, 24.0), stops, strict=True))
-        + '[[interface]]\ntheta_deg = 22.0\nfile = "b22.csv"\nsigma = 0.0001\n')
     start = "\n".join(f"{n} = {{ initial = {fit['parameters'][n]!r}, bounds = {bounds} }}"
                       for n, bounds in (("nu", "[1e-6, 2e-4]"), ("delta_deg", "[24.5, 30.0]")))
-    refit = calibrate(load_campaign(write(tmp_path, "check.toml", parameters=start,
-                                          dataset=data)), log=lambda msg: None)
+
+    def check(b, stops):
+        (data / "b22.csv").write_text("t,b\n" + "".join(
+            f"{float(t)!r},{float(v)!r}\n" for t, v in zip(candidates[0].times, b, strict=True)))
+        (data / "manifest.toml").write_text(
+            '[dataset]\nname = "design check"\nsource = "SYNTHETIC: tests/test_design.py"\n'
+            "synthetic = true\n[scene]\nh = 0.02\nb0 = 0.005\n"
+            + "".join(f"[[stopping_time]]\ntheta_deg = {th}\nvalue = {float(v)!r}\nsigma = 0.1\n"
+                      for th, v in zip((19.0, 22.0, 24.0), stops, strict=True))
+            + '[[interface]]\ntheta_deg = 22.0\nfile = "b22.csv"\nsigma = 0.0001\n')
+        return load_campaign(write(tmp_path, "check.toml", parameters=start, dataset=data))
+
+    stops = np.array([0.94, 1.3, 3.3])
+    r = np.asarray(Misfit(check(np.zeros(4), stops)).residuals_physical(best))
+    b, stops = r[1:5] * 1e-4, stops + r[[0, 5, 6]] * 0.1  # slopes 19, 22 (b, then its stop), 24
+    start = "\n".join(f"{n} = {{ initial = {fit['parameters'][n]!r}, bounds = {bounds} }}"
+                      for n, bounds in (("nu", "[1e-6, 2e-4]"), ("delta_deg", "[24.5, 30.0]")))
+    refit = calibrate(check(b, stops), log=lambda msg: None)
+    assert refit["misfit"] < 1e-12  # the data are the model's values at the start
     for n in campaign.names:
         assert math.isclose(refit["uncertainty"][n], predicted[n], rel_tol=1e-3), (n, refit,
                                                                                    predicted)
-
-
-def _only(campaign, candidate):
-    import dataclasses
-
-    # b at the candidate's times (interface_window = 0): the model's own values, the data of the
-    # check
-    return dataclasses.replace(campaign, interface_window=0.0, dataset=dataclasses.replace(
-        campaign.dataset, interface=(candidate.observation(),), velocity=(), stopping_time=()))
 
 
 @pytest.mark.parametrize("text, message", [

@@ -32,9 +32,14 @@ NZ = 10
 SIGMA = 1e-4  # m
 TRUTH = {"nu": 5e-5, "delta_deg": 26.0}
 
+# interface_window = 0: the tiny twin's data are the model's own b at the data times at nz = 10
+# (write_twin), so a fit at nz = 10 recovers the truth exactly; with the default windows (1.5
+# cells, which average b otherwise than b of the records at this 2 mm grid) the well-posed fit
+# ended at reduced chi2 67.8
 TWIN = """[campaign]
 dataset = "{dataset}"
 nz = 10
+interface_window = 0
 [parameters]
 {parameters}
 [optimizer]

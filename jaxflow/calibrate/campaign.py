@@ -33,13 +33,17 @@ RHEOLOGY_ONLY = {p.name: name for name, cls in RHEOLOGIES.items() for p in cls.p
 #: 1.7e-5 or more, above the round-off of the tangents by eleven orders
 MU2_GAP_DEG = 1e-3
 MAX_WINDOW_CELLS = 50.0  # interface_window: half-width in cells of interface travel, at most
-# interface_window by default: 0, b compared at the data times. Windows of 1.5 cells of travel
-# remove the cell-crossing wiggle from the misfit's derivative and, on the dense twin series,
-# most of the grid's bias (docs/twin_coverage.md), but their widths follow the data's own speed
-# and curvature, which sparse or raw series do not resolve (with 1.5 as default, wpd_twin fitted
-# at chi2/dof 49, and a refit of the model's own b at 4 points over 0.6 s ended at chi2 768).
-# A campaign with a dense series asks for them.
-DEFAULT_WINDOW_CELLS = 0.0
+# interface_window by default: 1.5 cells of travel where the source is friction alone (eq. 14),
+# whose windows take b of the momentum balance over every step with widths chosen by the model's
+# own b(t) (observables.WindowedInterface, travel): they remove the cell-crossing wiggle from
+# the misfit's derivative (d b(0.3 s)/d nu 0.03% from the smooth reference at nz = 200, against
+# 8% for b at the data times: docs/derivatives.md) and most of the grid's bias on the twins
+# (docs/twin_coverage.md). With a front or side walls the windows average the reconstructed b
+# with widths from the data's own speed and curvature, which sparse or raw series do not
+# resolve (wpd_twin fitted at chi2/dof 49 with such widths); there the default is 0, b at the
+# data times. With the model's widths wpd_twin fits at chi2/dof 0.73 and a noiseless four-point
+# series at chi2 2e-4.
+DEFAULT_WINDOW_CELLS = 1.5
 MESSAGE = 330  # characters at most of a planning error quoted after the campaign's file and line
 
 
@@ -140,7 +144,7 @@ def load_campaign(path) -> Campaign:
     # b(t) data compared with b averaged over a time window of this many cells of interface
     # travel each side (observables.WindowedInterface); 0: b at the data times
     window = toml.number(head, "interface_window", "[campaign]", 0.0, MAX_WINDOW_CELLS,
-                         required=False, default=DEFAULT_WINDOW_CELLS)
+                         required=False, default=None)
 
     params = toml.table(doc, "parameters", "the campaign file")
     if not params:
@@ -210,6 +214,10 @@ def load_campaign(path) -> Campaign:
         toml.fail("grid_check", f"grid_check = true needs nz <= 50000 (it refits at 2 nz); "
                   f"nz = {nz}")
 
+    if window is None:  # the default: windows where the source is friction alone
+        mentioned = {*params, *fixed, *dataset.scene}
+        terms = any(p.name in mentioned for cls in OPTIONAL_TERMS for p in cls.parameters)
+        window = 0.0 if terms else DEFAULT_WINDOW_CELLS
     campaign = Campaign(path=str(path), dataset=dataset, rheology=rheology, scheme=scheme,
                         nz=nz, courant=courant, free=tuple(free), fixed=fixed, steps=steps,
                         tolerance=tolerance, stepping=stepping, starts=starts, seed=seed,

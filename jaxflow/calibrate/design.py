@@ -110,16 +110,22 @@ def load_candidates(path):
 def _jacobian(misfit_cls, campaign, candidate, best):
     """J_c (rows of the candidate's weighted residuals, columns the parameters) at ``best``.
 
-    A b(t) candidate is predicted as the campaign will fit it: with its ``interface_window``,
-    whose widths follow the curve's speed and curvature, here those of the model's own b at
-    ``best`` (one evaluation with b at the times gives it)."""
+    The candidate is predicted as the campaign will fit it: added to the campaign's data at its
+    slope (so that the slope runs on the plan the refit will run: the same steps), a b(t)
+    candidate with the campaign's ``interface_window`` (whose widths follow the model's own b
+    where the source is friction alone; else the curve's speed and curvature, here those of
+    the model's own b at ``best``, which one evaluation with b at the times gives). Taken on
+    the candidate's own plan instead, the predicted sd of adding b(t) at 22 deg to Table 1
+    (nz = 10, tests/test_design.py) was 0.28% from the refit's."""
     o = candidate.observation()
+    field = candidate.kind  # the data set's field of its kind
 
     def misfit_of(o, **changes):
-        dataset = dataclasses.replace(
-            campaign.dataset, interface=(o,) if candidate.kind == "interface" else (),
-            velocity=(o,) if candidate.kind == "velocity" else (),
-            stopping_time=(o,) if candidate.kind == "stopping_time" else ())
+        d = campaign.dataset
+        kept = {f: tuple(x for x in getattr(d, f) if x.theta_deg == candidate.theta_deg)
+                for f in ("interface", "velocity", "stopping_time")}
+        kept[field] = (*kept[field], o)
+        dataset = dataclasses.replace(d, **kept)
         try:
             return misfit_cls(dataclasses.replace(campaign, dataset=dataset, **changes))
         except (ValueError, ArithmeticError) as err:
@@ -127,15 +133,30 @@ def _jacobian(misfit_cls, campaign, candidate, best):
                              f"{' '.join(str(err).split())[:200]}") from None
 
     if candidate.kind == "interface" and campaign.interface_window > 0.0:
-        r = np.asarray(misfit_of(o, interface_window=0.0).residuals_physical(jnp.asarray(best)))
+        m = misfit_of(o, interface_window=0.0)
+        r = np.asarray(m.residuals_physical(jnp.asarray(best)))[_rows(m, o)]
         o = dataclasses.replace(o, b=r * o.sigma)  # the data are zeros: r sigma is the model's b
     misfit = misfit_of(o)
     _, J = misfit.jacobian_physical(jnp.asarray(best))
-    J = np.asarray(J)
+    J = np.asarray(J)[_rows(misfit, o)]
     if not np.isfinite(J).all():
         raise ValueError(f"candidate {candidate.name}: its derivatives are not finite at the "
                          "best fit (a stopping time on a slope where the layer never stops?)")
     return J
+
+
+def _rows(misfit, o):
+    """The residuals of observation ``o`` in ``misfit`` (in the order of
+    ``Misfit._residuals_of_solution``: per slope, b(t), then U(Z), then stopping times)."""
+    at = 0
+    for g in misfit.groups:
+        for kind, size in (("interface", lambda x: len(x.t)), ("velocity", lambda x: len(x.Z)),
+                           ("stops", lambda x: 1)):
+            for x in g[kind]:
+                if x is o:
+                    return slice(at, at + size(x))
+                at += size(x)
+    raise LookupError("the observation is not in the misfit")
 
 
 def _logdet(F):

@@ -203,9 +203,16 @@ class Misfit:
             source = planning.source
             method = ("profile" if source.depth_dependent or source.time_dependent
                       else "momentum")
-            window = (WindowedInterface(tuple(sample_times), "windowed_b",
-                                        half_width=self._window_widths(interface, sample_times),
-                                        method=method),)
+            if method == "momentum":  # the widths follow the model's own interface
+                widest, bias = self._window_limits(interface, sample_times)
+                dz = float(self.inputs["h"]) / c.nz
+                window = (WindowedInterface(tuple(sample_times), "windowed_b", half_width=widest,
+                                            travel=c.interface_window * dz, bias=bias),)
+            else:
+                window = (WindowedInterface(tuple(sample_times), "windowed_b",
+                                            half_width=self._window_widths(interface,
+                                                                           sample_times),
+                                            method=method),)
         plan = timegrid.plan(planning, nz=c.nz, t_end=t_end, snapshots=tuple(snap_times),
                              samples=() if window else tuple(sample_times), courant=c.courant,
                              record_every=every, stepping=c.stepping,
@@ -223,6 +230,22 @@ class Misfit:
         samples = {t: k for k, t in enumerate(sample_times)}
         return {"theta": theta, "plan": plan, "interface": interface, "velocity": velocity,
                 "stops": stops, "snap_index": index, "sample_index": samples}
+
+    def _window_limits(self, interface, times):
+        """(widest, bias): for each time, the widest half-width [s] its window may take, a
+        quarter of its curve's time span (its time itself at most), and the largest smoothing
+        bias [m], WINDOW_BIAS of its point's sigma; where curves share a time, the smallest."""
+        widest, bias = {}, {}
+        for o in interface:
+            if o.threshold:
+                continue
+            t = np.asarray(o.t, float)
+            cap = 0.25 * (t.max() - t.min()) if t.size > 1 else float(t.max())
+            for tk in t:
+                key = float(tk)
+                widest[key] = min(widest.get(key, np.inf), max(cap, 1e-9))
+                bias[key] = min(bias.get(key, np.inf), WINDOW_BIAS * o.sigma)
+        return tuple(widest[float(t)] for t in times), tuple(bias[float(t)] for t in times)
 
     def _window_widths(self, interface, times):
         """Half-widths [s] of the windows of b at ``times``: ``interface_window`` cells of
