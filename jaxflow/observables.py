@@ -537,6 +537,8 @@ MODEL_WIDTH_ITERATIONS = 2
 #: widths, and with them the misfit, rough at relative parameter steps below 1e-3 (the Taylor
 #: remainder of tests/test_calibration.py fell with order 1.4 instead of 2 at nz = 20)
 FIT_SPAN = 4.0
+#: ... and the numbers of b each time gathers, about (WindowedInterface.stride)
+MODEL_POINTS = 512
 #: WindowedInterface's nodes per window, by method (measured: docs/derivatives.md)
 WINDOW_POINTS = {"momentum": 25, "profile": 97}
 
@@ -655,20 +657,26 @@ class WindowedInterface(Interface):
         Hann weight at the step midpoints t_{k+1/2} normalised over the window, a Riemann sum of
         the weight (smooth, vanishing at the window's ends with its slope) over every step in it.
         dt [s] may be traced (an adaptive plan: the weights follow the steps, continuously);
-        dt_min [s], a number, bounds it from below and fixes the steps gathered per window."""
+        dt_min [s], a number, bounds it from below and fixes the steps gathered per window.
+        With ``travel`` > 0 the steps are taken :meth:`stride` at a time, b of the balance over
+        each stride (the mean of its steps' b, exactly) at the stride's midpoint: each time
+        gathers at most about MODEL_POINTS numbers however wide its widest window."""
         t = np.asarray(self.times, float)
         half = np.minimum(np.asarray(self.half_width, float) * np.ones_like(t), t)
         dtype = M.dtype
         n = M.shape[0] - 1  # steps recorded
         G = int(min(n, math.ceil(2.0 * float(half.max(initial=0.0)) / dt_min) + 2))
-        k0 = jnp.clip(jnp.floor(jnp.asarray(t - half, dtype) / dt), 0, n - G).astype(jnp.int32)
-        k = k0[:, None] + jnp.arange(G, dtype=jnp.int32)[None]  # (times, G) steps k -> k + 1
-        mid = (k.astype(dtype) + 0.5) * dt
+        m = self.stride(G)
+        J = min(-(-G // m), n // m)  # strides gathered per time
+        k0 = jnp.clip(jnp.floor(jnp.asarray(t - half, dtype) / dt), 0,
+                      n - J * m).astype(jnp.int32)
+        k = k0[:, None] + m * jnp.arange(J, dtype=jnp.int32)[None]  # (times, J) k -> k + m
+        mid = (k.astype(dtype) + 0.5 * m) * dt
         offset = mid - jnp.asarray(t, dtype)[:, None]
-        b_k = from_balance(scene, M[k + 1] - M[k], scene.source_at(mid, 0.0), dt)
-        # a window that holds no midpoint (narrower than a step): b of the two steps around t,
-        # interpolated linearly
-        tent = jnp.maximum(1.0 - jnp.abs(offset) / dt, 0.0)
+        b_k = from_balance(scene, M[k + m] - M[k], scene.source_at(mid, 0.0), m * dt)
+        # a window that holds no midpoint (narrower than a stride): b of the two strides around
+        # t, interpolated linearly
+        tent = jnp.maximum(1.0 - jnp.abs(offset) / (m * dt), 0.0)
 
         def weights(width):
             x = offset / width[:, None]
@@ -677,12 +685,20 @@ class WindowedInterface(Interface):
 
         width = jnp.asarray(np.where(half > 0, half, 1.0), dtype)
         if self.travel > 0.0:
-            width = self._model_widths(width, weights, b_k, dt)
+            width = self._model_widths(width, weights, b_k, m * dt)
         c = weights(width)[1]
         b = jnp.sum(c * b_k, axis=1) / jnp.sum(c, axis=1)
         return jnp.where(jnp.asarray(half > 0.0), b, scene.b0)
 
-    def _model_widths(self, widest, weights, b_k, dt):
+    def stride(self, steps):
+        """Steps taken together by :meth:`of_steps` where a window may span ``steps`` steps:
+        1 with the half-widths as given; with ``travel`` > 0, steps // MODEL_POINTS (at least
+        1): the widest window a width may take is far wider than the width the model chooses
+        where b moves, and every step of it cost the twin's Jacobian 18.5 times that of b at the
+        data times (``docs/window_cost.md``)."""
+        return max(1, steps // MODEL_POINTS) if self.travel > 0.0 else 1
+
+    def _model_widths(self, widest, weights, b_k, step):
         """Half-widths [s] from the model's own interface (``travel`` > 0): the w that gives
         1/w^2 = (b'/travel)^2 + HANN_VARIANCE |b''| / (2 bias) + 1/w_max^2, w_max =
         ``half_width``, with b' and b'' of the weighted least-squares quadratic through the b_k
@@ -692,13 +708,13 @@ class WindowedInterface(Interface):
         ``bias`` where b turns; as a sum of squares, smooth in b' and b'' (|b''| as
         sqrt(b''^2 + e^2), e a thousandth of the curvature whose cap is w_max), it makes the
         widths, and the means, differentiable functions of the parameters: the widths follow
-        the run, not the data. Each width is then sqrt(w^2 + (3 dt)^2), so that a window spans
-        at least six steps, with w_max^2 - (3 dt)^2 in place of w_max^2 above so that it stays
-        within ``half_width``."""
+        the run, not the data. Each width is then sqrt(w^2 + (3 step)^2), ``step`` [s] the
+        spacing of the b_k, so that a window spans at least six of them, with w_max^2 -
+        (3 step)^2 in place of w_max^2 above so that it stays within ``half_width``."""
         dtype = b_k.dtype
         inverse_bias = 1.0 / (np.asarray(self.bias, float) * np.ones(len(self.times)))
         cap = 0.5 * HANN_VARIANCE * jnp.asarray(inverse_bias, dtype)  # [1/(m s^2)]
-        least = (3.0 * dt) ** 2
+        least = (3.0 * step) ** 2
         floor = 1.0 / jnp.maximum(widest**2 - least, 0.01 * widest**2)
         e = 1e-3 * floor / jnp.where(cap > 0.0, cap, 1.0)  # a curvature [m/s^2] of no effect
         span = widest  # of the fit
