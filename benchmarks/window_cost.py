@@ -2,11 +2,11 @@
 
 The campaign `calibration/twin_constant.toml` (198 observations, 3 slopes, nz = 100) is compared
 with b at the data times (`interface_window = 0`), with b of the momentum balance averaged over
-+-1.5 cells of interface travel (its own setting: the projection scheme forms the mean from
-M = int U dZ after every step, `observables.WindowedInterface.of_steps`, each width chosen by
-the model's b as it runs; and, to measure what that choice costs, with the widths of the data's
-speed and curvature), and with the mean of
-the reconstructed b over the same windows (`method = "profile"`, at 25 and 97 nodes per window,
++-1.5 cells of interface travel (its own setting: the projection scheme forms the mean from M = int
+U dZ after every step, `observables.WindowedInterface.of_steps`, each width chosen by the model's b
+as it runs, the steps taken in strides of about 1/512 of the widest window; and, to measure what
+that choice costs, every step with the widths of the data's speed and curvature), and with the mean
+of the reconstructed b over the same windows (`method = "profile"`, at 25 and 97 nodes per window,
 `WindowedInterface.points`). For each, one forward-mode Jacobian of the residuals (what
 Gauss-Newton, `grid_check` and `design` use, and what the sampler's gradient costs about) and one
 evaluation of the residuals, at the truth (5e-5 m^2/s, 26 deg), each the median of REPEATS runs
@@ -46,7 +46,8 @@ def variants():
     for the profile's mean), the others as the campaign sets them (momentum: the widths chosen
     by the model's own b as it runs)."""
     return [("b at the data times", 0.0, None, None),
-            ("+-1.5 cells, momentum, every step, widths from the model", 1.5, "momentum", None),
+            ("+-1.5 cells, momentum, strides of steps, widths from the model", 1.5, "momentum",
+             None),
             ("+-1.5 cells, momentum, every step, widths from the data", 1.5, "data", None)] + [
         (f"+-1.5 cells, profile, {n} nodes", 1.5, "profile", n) for n in NODES]
 

@@ -566,10 +566,11 @@ class WindowedInterface(Interface):
       pointwise reconstruction), and it stays within a fraction of a cell up to the stop
       (``docs/derivatives.md``). The projection scheme sums over every step in the window
       (:meth:`of_steps`, from M after each step, one number per step that the driver keeps
-      anyway), so it takes no nodes; each time gathers the steps of its widest window (the
-      Jacobian of the twin campaign: 1.7 times that of b at the data times with widths as
-      given, 18.5 times with widths from the model within a quarter of each curve's span,
-      ``docs/window_cost.md``); the exact scheme sums over :meth:`nodes`. Sources varying in
+      anyway), so it takes no nodes; each time gathers the steps of its widest window, with
+      ``travel`` > 0 :meth:`stride` at a time (the Jacobian of the twin campaign: 1.6 times
+      that of b at the data times with widths as given, 3.1 times with widths from the model
+      within a quarter of each curve's span, ``docs/window_cost.md``); the exact scheme sums
+      over :meth:`nodes`. Sources varying in
       depth (side walls) are refused; with a source varying in time, S must keep away from 0
       within each window.
     * ``"profile"``: the mean of the plan's reconstruction of b from U at the nodes (any source).
@@ -581,8 +582,9 @@ class WindowedInterface(Interface):
     (scheme 'projection' only: the exact scheme's b has no wiggle to average and is refused a
     width it cannot choose). Widths from the model need no estimate of the interface's speed
     and follow it as the parameters move, smoothly: d b(0.3 s)/d nu at 1.5 cells (22 deg,
-    nu = 5e-5) is 0.27, 0.098, 0.031% from the smooth reference at nz = 50, 100, 200, as
-    with the width fixed at the measured speed (``docs/derivatives.md``).
+    nu = 5e-5) is 0.27, 0.097, 0.040% from the smooth reference at nz = 50, 100, 200 (0.22,
+    0.091, 0.029% with the width fixed at the measured speed, ``docs/derivatives.md``;
+    ``tests/test_derivatives.py``).
 
     ``half_width`` [s] (> 0; one for all times or one per time), ``points``: nodes per window
     (odd, >= 5; default :data:`WINDOW_POINTS` of the method; the projection scheme's momentum
@@ -695,7 +697,8 @@ class WindowedInterface(Interface):
         1 with the half-widths as given; with ``travel`` > 0, steps // MODEL_POINTS (at least
         1): the widest window a width may take is far wider than the width the model chooses
         where b moves, and every step of it cost the twin's Jacobian 18.5 times that of b at the
-        data times (``docs/window_cost.md``)."""
+        data times, with strides 3.1 times (``docs/window_cost.md``; the nz = 200 error of
+        d b(0.3 s)/d nu went from 0.031 to 0.040%)."""
         return max(1, steps // MODEL_POINTS) if self.travel > 0.0 else 1
 
     def _model_widths(self, widest, weights, b_k, step):

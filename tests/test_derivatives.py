@@ -255,7 +255,7 @@ def test_a_window_of_a_few_cells_removes_the_interface_wiggle_from_the_derivativ
 def test_the_momentum_b_derivative_error_falls_with_the_grid():
     # b(0.3 s) of the momentum balance over +-1.5 cells of travel, each width chosen by the
     # model's own b (WindowedInterface(travel=...), a campaign's default): the rms error of its
-    # nu derivative is measured 0.27%, 0.098%, 0.031% at nz = 50, 100, 200 (0.22, 0.091, 0.029%
+    # nu derivative is measured 0.27%, 0.097%, 0.040% at nz = 50, 100, 200 (0.22, 0.091, 0.029%
     # with the width fixed at the measured speed, fitted order 1.48 to nz = 800,
     # docs/derivatives.md); b of the profile over +-3 cells stalls at about 0.1% (order 0.11),
     # and so does the plain b at 6-9%. The test fails if the error stops falling: fitted order

@@ -36,7 +36,7 @@ MAX_WINDOW_CELLS = 50.0  # interface_window: half-width in cells of interface tr
 # interface_window by default: 1.5 cells of travel where the source is friction alone (eq. 14),
 # whose windows take b of the momentum balance over every step with widths chosen by the model's
 # own b(t) (observables.WindowedInterface, travel): they remove the cell-crossing wiggle from
-# the misfit's derivative (d b(0.3 s)/d nu 0.03% from the smooth reference at nz = 200, against
+# the misfit's derivative (d b(0.3 s)/d nu 0.04% from the smooth reference at nz = 200, against
 # 8% for b at the data times: docs/derivatives.md) and most of the grid's bias on the twins
 # (docs/twin_coverage.md). With a front or side walls the windows average the reconstructed b
 # with widths from the data's own speed and curvature, which sparse or raw series do not
