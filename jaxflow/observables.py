@@ -723,8 +723,13 @@ class WindowedInterface(Interface):
         span = widest  # of the fit
         for _ in range(MODEL_WIDTH_ITERATIONS):
             x, c = weights(span)
-            _, c1, c2 = _weighted_quadratic(x, c, b_k)
-            speed, curvature = c1 / span, 2.0 * c2 / span**2
+            # a window of fewer than three b (a time within the first steps) fits no quadratic:
+            # there the width is the widest one (both terms 0), and the fit is made with weights
+            # 1 only to keep its derivative finite
+            ok = jnp.sum(c > 0.0, axis=1) >= 3
+            _, c1, c2 = _weighted_quadratic(x, jnp.where(ok[:, None], c, 1.0), b_k)
+            speed = jnp.where(ok, c1, 0.0) / span
+            curvature = 2.0 * jnp.where(ok, c2, 0.0) / span**2
             inverse = ((speed / self.travel) ** 2 + cap * jnp.sqrt(curvature**2 + e**2) + floor)
             width = jnp.sqrt(1.0 / inverse + least)
             span = 1.0 / jnp.sqrt(1.0 / (FIT_SPAN * width) ** 2 + 1.0 / widest**2)
