@@ -34,7 +34,7 @@ RHEOLOGY_ONLY = {p.name: name for name, cls in RHEOLOGIES.items() for p in cls.p
 MU2_GAP_DEG = 1e-3
 MAX_WINDOW_CELLS = 50.0  # interface_window: half-width in cells of interface travel, at most
 # interface_window by default: 1.5 cells of travel where the source is friction alone (eq. 14),
-# whose windows take b of the momentum balance over every step with widths chosen by the model's
+# whose windows take b of the momentum balance of the steps with widths chosen by the model's
 # own b(t) (observables.WindowedInterface, travel): they remove the cell-crossing wiggle from
 # the misfit's derivative (d b(0.3 s)/d nu 0.04% from the smooth reference at nz = 200, against
 # 8% for b at the data times: docs/derivatives.md) and most of the grid's bias on the twins
@@ -42,7 +42,7 @@ MAX_WINDOW_CELLS = 50.0  # interface_window: half-width in cells of interface tr
 # with widths from the data's own speed and curvature, which sparse or raw series do not
 # resolve (wpd_twin fitted at chi2/dof 49 with such widths); there the default is 0, b at the
 # data times. With the model's widths wpd_twin fits at chi2/dof 0.73 and a noiseless four-point
-# series at chi2 2e-4.
+# series (nz = 40) at chi2 1.8e-4.
 DEFAULT_WINDOW_CELLS = 1.5
 MESSAGE = 330  # characters at most of a planning error quoted after the campaign's file and line
 
