@@ -8,10 +8,12 @@ available here, and every figure says so.
 
 from __future__ import annotations
 
+import functools
 import math
 import pathlib
 import time
 
+import jax
 import numpy as np
 
 from jaxflow import analytic, paper
@@ -19,7 +21,8 @@ from jaxflow._progress import Progress
 from jaxflow.profiles import BagnoldProfile, ExponentialProfile, LinearProfile
 from jaxflow.rheology import ConstantViscosity, Inviscid, MuI
 from jaxflow.scene import Scene
-from jaxflow.simulate import simulate
+from jaxflow.simulate import simulate, simulate_batch
+from jaxflow.timegrid import plan
 
 SLOPES = (19.0, 22.0, 24.0)
 PROFILES = {"linear": LinearProfile(), "exponential": ExponentialProfile(),
@@ -44,6 +47,33 @@ def _scene(theta, profile="linear", nu=None, rheology=None):
     if rheology is None:
         rheology = Inviscid() if nu is None else ConstantViscosity(nu)
     return Scene.from_degrees(theta, 26.0, profile=PROFILES[profile], rheology=rheology)
+
+
+@functools.lru_cache(maxsize=64)
+def _run(theta, profile="linear", nu=None, mu_i=False, nz=200):
+    """The run of one scene (nu None: inviscid; mu_i: the mu(I) rheology of section 4.5), kept
+    for the figures drawn after it in the same process: Table 1 and Figures 10-12, 14-16 share
+    runs, each with the profiles at SNAPSHOTS of its slope, so ``jaxflow figures`` simulates and
+    compiles each scene once (21 programs instead of 62)."""
+    scene = _scene(theta, profile, nu, MuI() if mu_i else None)
+    snapshots = SNAPSHOTS.get(theta)
+    return simulate(scene, nz=nz, **({} if snapshots is None else {"snapshots": snapshots}))
+
+
+def _sweep(scenes, nz):
+    """Solutions of scenes of one structure and one planned end (a sweep in nu at one slope),
+    compiled once: ``simulate_batch`` on an adaptive plan made for the member needing the
+    smallest step, so each member takes the step of its own viscosity
+    (:func:`jaxflow.timegrid.time_step`), as an adaptive run of it alone would (a run planned
+    alone rounds its step down to whole blocks: t_stop differs by 1.5e-4 relative at nz = 25,
+    1.3e-5 at nz = 100); one compilation instead of one per member (9 s against 28 s at nz = 25,
+    10 s against 49 s at nz = 100, the ten viscosities of Figure 13 at 22 deg)."""
+    plans = [plan(s, nz=nz) for s in scenes]
+    if len({p.t_end for p in plans}) > 1 or any(p.scheme != "projection" for p in plans):
+        return [simulate(s, nz=nz) for s in scenes]
+    finest = max(range(len(scenes)), key=lambda k: plans[k].n_steps)
+    batch = simulate_batch(scenes, plan(scenes[finest], nz=nz, adaptive=True))
+    return [jax.tree_util.tree_map(lambda x, k=k: x[k], batch) for k in range(len(scenes))]
 
 
 def _curve(sol, stride=None):
@@ -90,15 +120,15 @@ def _save(fig, out, name):
 
 
 def _b_panels(out, name, panels, nz):
-    """One b(t) panel per (title, scene_of_theta, key), each with the three slopes."""
+    """One b(t) panel per (title, run_of_theta, key), each with the three slopes."""
     plt = _plt()
     fig, axes = plt.subplots(1, len(panels), figsize=(13, 3.8), sharey=True,
                              constrained_layout=True)
     data = {}
-    for ax, (title, scene_of, key) in zip(axes, panels, strict=True):
+    for ax, (title, run_of, key) in zip(axes, panels, strict=True):
         sols = []
         for k, theta in enumerate(SLOPES):
-            sol = simulate(scene_of(theta), nz=nz)
+            sol = run_of(theta)
             sols.append(sol)
             data[f"{key}/{theta:g}"] = _curve(sol)
             ax.plot(sol.t, sol.b, color=f"C{k}", label=f"θ = {theta:g}°")
@@ -114,18 +144,21 @@ def _b_panels(out, name, panels, nz):
 def figure_5(out, nz=200):
     """Inviscid b(t) (eq. 16) for the three initial profiles and three slopes."""
     return _b_panels(out, "figure05", [
-        (f"Fig. 5: inviscid, {p} profile", lambda theta, p=p: _scene(theta, p), p)
+        (f"Fig. 5: inviscid, {p} profile", lambda theta, p=p: _run(theta, p, nz=nz), p)
         for p in PROFILES], nz)
 
 
 def figure_10(out, nz=200):
     """b(t) with constant viscosity, linear profile: nu = 1e-5, 5e-5, 1e-4 m^2/s."""
     return _b_panels(out, "figure10", [
-        (f"Fig. 10: ν = {nu:g} m²/s", lambda theta, nu=nu: _scene(theta, nu=nu), f"{nu:g}")
+        (f"Fig. 10: ν = {nu:g} m²/s", lambda theta, nu=nu: _run(theta, nu=nu, nz=nz),
+         f"{nu:g}")
         for nu in (1e-5, 5e-5, 1e-4)], nz)
 
 
-SNAPSHOTS = {19.0: (0.0, 0.1, 0.2, 0.3, 0.4), 24.0: (0.0, 0.25, 0.5, 0.75, 1.0)}
+# times [s] of the U(Z) profiles of every run at each slope (Figures 11, 12, 15; 16 at 0.5 s)
+SNAPSHOTS = {19.0: (0.0, 0.1, 0.2, 0.3, 0.4), 22.0: (0.0, 0.25, 0.5, 0.75, 1.0),
+             24.0: (0.0, 0.25, 0.5, 0.75, 1.0)}
 
 
 def _profiles_panel(ax, sol, title):
@@ -146,7 +179,7 @@ def figure_11(out, nz=200):
     data = {}
     panels = [(nu, theta) for nu in (5e-5, 1e-4) for theta in (19.0, 24.0)]
     for ax, (nu, theta) in zip(axes, panels, strict=True):
-        sol = simulate(_scene(theta, nu=nu), nz=nz, snapshots=SNAPSHOTS[theta])
+        sol = _run(theta, nu=nu, nz=nz)
         data[f"{nu:g}/{theta:g}"] = _profiles_panel(
             ax, sol, f"Fig. 11: ν = {nu:g} m²/s, θ = {theta:g}°")
     axes[0].set_ylabel("Z [m]")
@@ -162,7 +195,7 @@ def figure_12(out, nz=200):
     fig, axes = plt.subplots(1, 4, figsize=(15, 3.8), constrained_layout=True)
     data = {}
     for i, name in enumerate(("exponential", "bagnold")):
-        sol = simulate(_scene(24.0, name, 5e-5), nz=nz, snapshots=SNAPSHOTS[24.0])
+        sol = _run(24.0, name, 5e-5, nz=nz)
         data[f"{name}/profiles"] = _profiles_panel(axes[2 * i], sol,
                                                    f"Fig. 12: {name}, θ = 24°")
         axes[2 * i].set_ylabel("Z [m]")
@@ -170,7 +203,7 @@ def figure_12(out, nz=200):
         ax = axes[2 * i + 1]
         sols = []
         for k, theta in enumerate(SLOPES):
-            s = simulate(_scene(theta, name, 5e-5), nz=nz)
+            s = _run(theta, name, 5e-5, nz=nz)
             sols.append(s)
             data[f"{name}/{theta:g}"] = _curve(s)
             ax.plot(s.t, s.b, color=f"C{k}", label=f"θ = {theta:g}°")
@@ -210,8 +243,8 @@ def figure_13(out, nz=100, nus=None):
     exponents = {}
     for k, theta in enumerate(SLOPES):
         t0 = float(analytic.stopping_time(_scene(theta)))
-        stops = np.array([float(simulate(_scene(theta, nu=float(nu)), nz=nz).t_stop)
-                          for nu in nus])
+        stops = np.array([float(sol.t_stop) for sol in
+                          _sweep([_scene(theta, nu=float(nu)) for nu in nus], nz)])
         fit = nus >= FIG13_FIT_FROM
         p, se = power_law_exponent(nus[fit], t0 - stops[fit])
         exponents[f"{theta:g}"] = {"p": p, "stderr": se}
@@ -235,7 +268,7 @@ def table_1(out, nz=200):
     rows = []
     for theta in SLOPES:
         inviscid = float(analytic.stopping_time(_scene(theta)))
-        viscous = float(simulate(_scene(theta, nu=5e-5), nz=nz).t_stop)
+        viscous = float(_run(theta, nu=5e-5, nz=nz).t_stop)
         rows.append({"theta_deg": theta, "inviscid_model": inviscid,
                      "inviscid_paper": paper.TABLE1_INVISCID_T_STOP[theta],
                      "experiment": paper.TABLE1_EXPERIMENT_T_STOP[theta],
@@ -257,7 +290,7 @@ def figure_14(out, nz=200):
     fig, ax = plt.subplots(figsize=(5.5, 4), constrained_layout=True)
     data, sols = {}, []
     for k, theta in enumerate(SLOPES):
-        sol = simulate(_scene(theta, rheology=MuI()), nz=nz)
+        sol = _run(theta, mu_i=True, nz=nz)
         sols.append(sol)
         data[f"{theta:g}"] = _curve(sol)
         ax.plot(sol.t, sol.b, color=f"C{k}", label=f"θ = {theta:g}°")
@@ -276,7 +309,7 @@ def figure_15(out, nz=200):
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.8), sharey=True, constrained_layout=True)
     data = {}
     for ax, theta in zip(axes, (19.0, 24.0), strict=True):
-        sol = simulate(_scene(theta, rheology=MuI()), nz=nz, snapshots=SNAPSHOTS[theta])
+        sol = _run(theta, mu_i=True, nz=nz)
         data[f"{theta:g}"] = _profiles_panel(ax, sol, f"Fig. 15: μ(I), θ = {theta:g}°")
         ax.legend(fontsize=7, loc="best")
     axes[0].set_ylabel("Z [m]")
@@ -289,15 +322,15 @@ def figure_16(out, nz=200):
     plt = _plt()
     fig, (ax_b, ax_u) = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
     data, sols = {}, []
-    cases = (("inviscid", Inviscid()), ("constant ν = 5e-5", ConstantViscosity(5e-5)),
-             ("μ(I)", MuI()))
+    cases = (("inviscid", {}), ("constant ν = 5e-5", {"nu": 5e-5}), ("μ(I)", {"mu_i": True}))
+    half = SNAPSHOTS[22.0].index(0.5)
     for k, (label, rheology) in enumerate(cases):
-        sol = simulate(_scene(22.0, rheology=rheology), nz=nz, snapshots=(0.5,))
+        sol = _run(22.0, nz=nz, **rheology)
         sols.append(sol)
         data[label] = {**_curve(sol), "Z": np.asarray(sol.Z).tolist(),
-                       "U_0.5": np.asarray(sol.U[0]).tolist()}
+                       "U_0.5": np.asarray(sol.U[half]).tolist()}
         ax_b.plot(sol.t, sol.b, color=f"C{k}", label=label)
-        ax_u.plot(sol.U[0], sol.Z, color=f"C{k}", label=label)
+        ax_u.plot(sol.U[half], sol.Z, color=f"C{k}", label=label)
     ax_b.plot(paper.TABLE1_EXPERIMENT_T_STOP[22.0], 0.02, "k*", ms=9,
               label="experiment t_stop (Table 1)")
     _time_axis(ax_b, sols, (paper.TABLE1_EXPERIMENT_T_STOP[22.0],))
