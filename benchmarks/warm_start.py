@@ -64,8 +64,9 @@ def main():
         "process: first with an empty cache folder (JAXFLOW_CACHE_DIR), then with the programs "
         "the first run kept. Wall times include starting Python and importing JAX.", "",
         "| command | cold [s] | warm [s] | cold / warm |", "| --- | --- | --- | --- |", *rows,
-        "", "`jaxflow figures` makes all nine figures (Figures 5, 10-16 and Table 1, 69 "
-        "simulations); `--only 5,13` makes some of them.", "",
+        "", "`jaxflow figures` makes all nine figures (Figures 5, 10-16 and Table 1; each scene "
+        "simulated once, Figure 13's ten viscosities at a slope in one batch); `--only 5,13` "
+        "makes some of them.", "",
         NOTE, ""])
     (ROOT / "docs" / "warm_start.md").write_text(text)
 
