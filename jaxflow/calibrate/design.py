@@ -34,6 +34,7 @@ from jaxflow.calibrate.data import (
     VelocityObservation,
 )
 from jaxflow.calibrate.tomlcheck import Located, finite_number, show
+from jaxflow.observables import WindowedInterface
 
 KINDS = ("interface", "velocity", "stopping_time")
 
@@ -114,7 +115,8 @@ def _jacobian(misfit_cls, campaign, candidate, best):
     slope (so that the slope runs on the plan the refit will run: the same steps), a b(t)
     candidate with the campaign's ``interface_window`` (whose widths follow the model's own b
     where the source is friction alone; else the curve's speed and curvature, here those of
-    the model's own b at ``best``, which one evaluation with b at the times gives). Taken on
+    the model's own b at ``best``, which one evaluation with b at the times gives; the model's own
+    widths need no such evaluation). Taken on
     the candidate's own plan instead, the predicted sd of adding b(t) at 22 deg to Table 1
     (nz = 10, tests/test_design.py) was 0.28% from the refit's."""
     o = candidate.observation()
@@ -132,11 +134,16 @@ def _jacobian(misfit_cls, campaign, candidate, best):
             raise ValueError(f"candidate {candidate.name}: cannot be planned: "
                              f"{' '.join(str(err).split())[:200]}") from None
 
-    if candidate.kind == "interface" and campaign.interface_window > 0.0:
+    misfit = misfit_of(o)
+    if candidate.kind == "interface" and any(
+            isinstance(w, WindowedInterface) and w.travel == 0.0
+            for g in misfit.groups for w in g["plan"].observe):
+        # widths from the data: the candidate takes the model's own b (its data are zeros, so
+        # r sigma is the model's b); widths chosen by the model need no such evaluation
         m = misfit_of(o, interface_window=0.0)
         r = np.asarray(m.residuals_physical(jnp.asarray(best)))[_rows(m, o)]
-        o = dataclasses.replace(o, b=r * o.sigma)  # the data are zeros: r sigma is the model's b
-    misfit = misfit_of(o)
+        o = dataclasses.replace(o, b=r * o.sigma)
+        misfit = misfit_of(o)
     _, J = misfit.jacobian_physical(jnp.asarray(best))
     J = np.asarray(J)[_rows(misfit, o)]
     if not np.isfinite(J).all():
