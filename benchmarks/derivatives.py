@@ -36,7 +36,8 @@ jax.config.update("jax_enable_x64", True)  # this script differentiates in float
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 SIZES = (50, 100, 200, 400)
 FINE = 800  # the issue's finest grid, for the rows whose errors the issue bounds
-FINE_ROWS = ("t_stop wrt nu", "b(0.3 s), momentum, +-1.5-cell window, wrt nu")
+FINE_ROWS = ("t_stop wrt nu", "b(0.3 s), momentum, +-1.5-cell window, wrt nu",
+             "b(0.3 s), momentum, widths chosen by the model (1.5 cells of travel), wrt nu")
 POINTS = 61
 H = 0.02
 SPEED = 0.0098  # m/s: db/dt of the default scene at 0.3 s (nz = 50..400 records), for the windows
@@ -76,10 +77,12 @@ def cases(nodes=False):
         slope = abs(float(jax.grad(f)(5e-5)))
         return f, 5e-5, 1.5 * (H / nz) / slope, 3, H / nz
 
-    def b_windowed(cells, method, points=None):  # the same, averaged over a window of travel
-        def build(nz):
-            obs = WindowedInterface((0.3,), "bw", half_width=cells * (H / nz) / SPEED,
-                                    points=points, method=method)
+    def b_windowed(cells, method, points=None, model=False):  # averaged over a window of travel
+        def build(nz):  # model: each half-width chosen by the run's own b (a campaign's default)
+            obs = (WindowedInterface((0.3,), "bw", half_width=0.15, travel=cells * (H / nz))
+                   if model else
+                   WindowedInterface((0.3,), "bw", half_width=cells * (H / nz) / SPEED,
+                                     points=points, method=method))
             plan = jf.plan(constant(6e-5), nz=nz, t_end=0.5, samples=(0.3,), observe=(obs,))
             f = lambda nu: jf.simulate(constant(nu), plan=plan).observed["bw"][0]  # noqa: E731
             slope = abs(float(jax.grad(f)(5e-5)))
@@ -90,8 +93,12 @@ def cases(nodes=False):
         times = tuple(np.linspace(0.05, 0.6, 12).tolist())
 
         def build(nz):
-            obs = () if not window else (WindowedInterface(
-                times, "bw", half_width=3 * (H / nz) / SPEED, method=window),)
+            if window == "model":  # a campaign's default: 1.5 cells of travel, bias <= 0.1 sigma
+                obs = (WindowedInterface(times, "bw", half_width=0.15, travel=1.5 * (H / nz),
+                                         bias=1e-5),)
+            else:
+                obs = () if not window else (WindowedInterface(
+                    times, "bw", half_width=3 * (H / nz) / SPEED, method=window),)
             plan = jf.plan(constant(5.5e-5), nz=nz, t_end=0.7, samples=times, observe=obs)
             data = np.asarray(jf.simulate(constant(4e-5), nz=400, t_end=0.7,
                                           samples=times).sample_b)
@@ -133,9 +140,12 @@ def cases(nodes=False):
             ("b(0.3 s), momentum, +-1.5-cell window, wrt nu", "cells",
              b_windowed(1.5, "momentum")),
             ("b(0.3 s), momentum, +-3-cell window, wrt nu", "cells", b_windowed(3.0, "momentum")),
+            ("b(0.3 s), momentum, widths chosen by the model (1.5 cells of travel), wrt nu",
+             "cells", b_windowed(1.5, "momentum", model=True)),
             ("misfit of b at 12 times wrt nu", "chi2", misfit(None)),
             ("the same, b of the profile, +-3-cell windows", "chi2", misfit("profile")),
             ("the same, momentum, +-3-cell windows", "chi2", misfit("momentum")),
+            ("the same, momentum, widths chosen by the model", "chi2", misfit("model")),
             ("t_c wrt nu", "steps", lowest("t_c")),
             ("b_min wrt nu", "cells", lowest("b_min")),
             ("t_c of the reconstructed b, wrt nu", "steps", lowest("t_c", True)),
@@ -234,7 +244,10 @@ def main():
               "b (observables.WindowedInterface): a Hann weight over +-1.5 or +-3 "
               "cells of interface travel (half-width N dZ / 0.0098 m/s), of the reconstructed b "
               "at 97 nodes a window (method 'profile') or of b from the momentum balance "
-              "dM/dt = -S (h - b) over every step (method 'momentum'). The misfit: b at 12 "
+              "dM/dt = -S (h - b) over every step (method 'momentum'); 'widths chosen by the "
+              "model': each half-width from the run's own momentum b (WindowedInterface with "
+              "travel = 1.5 dZ, a campaign's default; widest 0.15 s; for the misfit with "
+              "bias = 1e-5 m, a tenth of sigma). The misfit: b at 12 "
               "times in [0.05, 0.6] s against b of an "
               "nz = 400 run at nu = 4e-5, sigma = 1e-4 m. t_c and b_min: the Solution's, from "
               "the momentum interface of every step (observables.lowest_of_balance), and, for "

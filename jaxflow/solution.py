@@ -35,7 +35,11 @@ class Solution:
     first step and where b' accelerates, since the step uses the previous b').
     plan: the static settings (:class:`~jaxflow.timegrid.Plan`);
     sample_times [s], sample_b [m]: b at ``plan.sample_times`` (interface samples without
-    profiles, as snapshot_b), None for schemes that do not take them; dt: the time step taken
+    profiles, as snapshot_b), None for schemes that do not take them (their derivative with
+    respect to the parameters jumps each time the interface crosses a cell: 6-9% rms error for
+    d b(0.3 s)/d nu at every nz, ``docs/derivatives.md``; to differentiate b at given times,
+    observe :class:`~jaxflow.observables.WindowedInterface` with ``travel``, whose error falls
+    with the grid); dt: the time step taken
     [s] (projection: computed from the parameters evaluated; None otherwise);
     observed: the results of the plan's own observations (``Plan.observe``,
     :class:`~jaxflow.observables.AtTimes`), by field name.
