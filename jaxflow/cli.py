@@ -25,6 +25,7 @@ from jaxflow._files import check_outputs, clean_stale, commit, commit_all, stage
 from jaxflow._progress import Progress, wanted
 from jaxflow._provenance import provenance
 from jaxflow.sources import OPTIONAL_TERMS
+from jaxflow.timegrid import INTERFACE_CHOICES
 
 PROFILE_CHOICES = ("linear", "exponential", "bagnold")
 RHEOLOGY_CHOICES = ("inviscid", "constant", "mu-i")
@@ -131,8 +132,9 @@ def build_parser():
                    help="largest (and first) step of the moving-interface scheme [s] (1e-4)")
     s.add_argument("--record-every", type=int, default=None,
                    help="record b every this many steps (preset: 1)")
-    s.add_argument("--interface", choices=("continuous", "eq32", "eq31"), default="continuous",
-                   help="reconstruction of b from U (continuous: differentiable form of eq. 32)")
+    s.add_argument("--interface", choices=INTERFACE_CHOICES, default="continuous",
+                   help="reconstruction of b from U (continuous: differentiable form of eq. 32; "
+                        "momentum: b of the momentum balance, a source constant in depth)")
     for term in OPTIONAL_TERMS:  # the source terms beyond eq. (14), from their metadata
         for p in term.parameters:
             s.add_argument(p.flag, type=float, default=p.default, metavar=p.name.upper(),

@@ -334,6 +334,43 @@ def test_the_interface_near_the_stop_is_within_a_cell():
     assert cells[1] < 0.7 * cells[0], cells
 
 
+def test_the_momentum_interface_is_within_a_cell_up_to_the_stop():
+    # plan(interface="momentum"): the records (and sample_b) are b of the momentum balance of
+    # each step. Against the same at nz = 800, measured in cells of each grid: the last 2% of the
+    # run 0.80 and 0.35 cell at nz = 50 and 100 (the reconstruction: 3.59 and 3.68), and over
+    # [0, 0.9 t_stop] an rms of 0.034 and 0.024 cell (the reconstruction: 0.126 and 0.072).
+    # Bounds: the one cell near the stop; elsewhere no worse than the reconstruction
+    # (measured: a quarter to a third of it), and the error near the stop falling with the grid
+    # (measured ratio 0.44: bound 0.7, as above).
+    scene = jf.Scene.from_degrees(22.0, rheology=jf.ConstantViscosity(NU))
+    h = float(scene.h)
+    t_stop = float(jf.simulate(scene, nz=800, t_end=1.0, interface="momentum").t_stop)
+    late = np.linspace(0.98, 0.999, 39) * t_stop
+    early = np.linspace(0.0, 0.9, 100) * t_stop
+    times = (*late, *early)
+
+    def b(nz, interface):
+        return np.asarray(jf.simulate(scene, nz=nz, t_end=1.0, samples=times,
+                                      interface=interface).sample_b)
+
+    truth = b(800, "momentum")
+    near, rms = {}, {}
+    for interface in ("momentum", "continuous"):
+        for nz in (50, 100):
+            cells = (b(nz, interface) - truth) * nz / h
+            near[interface, nz] = float(np.max(np.abs(cells[:39])))
+            rms[interface, nz] = float(np.sqrt(np.mean(cells[39:] ** 2)))
+    assert max(near["momentum", 50], near["momentum", 100]) < 1.0, near
+    assert near["momentum", 100] < 0.7 * near["momentum", 50], near
+    assert all(rms["momentum", nz] <= rms["continuous", nz] for nz in (50, 100)), rms
+    sol = jf.simulate(scene, nz=50, interface="momentum", snapshots=(0.0, 0.3))
+    assert float(sol.b[0]) == float(scene.b0) and float(sol.snapshot_b[0]) == float(scene.b0)
+    assert np.all((np.asarray(sol.b) >= 0.0) & (np.asarray(sol.b) <= h))
+    walls = scene.replace(source=jf.Friction() + jf.SideWalls(mu_w=0.3, width=0.2))
+    with pytest.raises(ValueError, match="interface = 'momentum' needs a source constant"):
+        jf.plan(walls, nz=50, interface="momentum")
+
+
 def test_the_model_chooses_each_window_from_its_own_b():
     # M of every step made from an exact parabola b(t) = 4 mm + c (t - 0.31 s)^2 through the
     # balance M_{k+1} - M_k = S dt (b(t_{k+1/2}) - h). The mean takes the steps m at a time

@@ -161,6 +161,11 @@ def make_plan(scene, s):
     """The projection scheme's :class:`~jaxflow.timegrid.Plan` from the common settings ``s``
     (:class:`~jaxflow.timegrid.Settings`): whole blocks of steps reaching t_end, the CFL step of
     eq. (30) fixed (or, adaptive, computed at run time; the plan then fixes the most blocks)."""
+    if s.interface == "momentum" and (scene.source.depth_dependent or not s.track_lowest):
+        raise ValueError("interface = 'momentum' needs a source constant in depth and "
+                         "track_lowest = True (the balance dM/dt = -S (h - b) of every step); "
+                         f"got source {scene.source!r:.80}, track_lowest = {s.track_lowest}; "
+                         "valid here: interface = 'continuous', 'eq32' or 'eq31'")
     if s.stepping == "implicit" and not scene.rheology.uniform:
         raise ValueError(f"stepping = 'implicit' supports rheology 'constant' only; got "
                          f"'{scene.rheology.name}' (use stepping = 'explicit')")
@@ -421,8 +426,12 @@ def _run(scene, plan):
         raise ValueError("WindowedInterface: method = 'momentum' needs a source constant in "
                          "depth (the balance dM/dt = -S (h - b)); use method = 'profile'")
     balance = plan.track_lowest and not scene.source.depth_dependent
+    if plan.interface == "momentum" and not balance:
+        raise ValueError("interface = 'momentum' needs a source constant in depth and "
+                         "track_lowest = True; valid here: 'continuous', 'eq32' or 'eq31'")
     stepwise = balance or bool(windows)
-    interface = BATCHED_INTERFACES[plan.interface]
+    # interface "momentum": the records are b of the balance; U is reconstructed as "continuous"
+    interface = BATCHED_INTERFACES.get(plan.interface, BATCHED_INTERFACES["continuous"])
     steps, quiet_steps = _block_steps(
         implicit_step if plan.stepping == "implicit" else explicit_step, K,
         plan.adjoint == "forward", means=stepwise)
@@ -687,8 +696,12 @@ def _run(scene, plan):
             moved = jnp.clip(h + jnp.diff(M) / (jnp.where(S > 0.0, S, 1.0) * dt), -h, h)
             lows = jnp.where(S > 0.0, moved, b[1:])
             t_c, b_min = lowest_of_balance(lows, dt, span, fallback=reconstructed)
+            if plan.interface == "momentum":  # at the steps' ends: the mean of the two around
+                b = jnp.clip(jnp.concatenate([scene.b0[None], 0.5 * (lows[:-1] + lows[1:]),
+                                              b[-1:]]), 0.0, scene.h)
         else:
             t_c, b_min = reconstructed()
+        every_b = b
         b = b[::every]
     t = jnp.arange(plan.n_records + 1, dtype=dtype) * (dt * every)
     if not plan.track_lowest:
@@ -720,6 +733,12 @@ def _run(scene, plan):
         v = masked(need == 0, jnp.broadcast_to(r.of_block(initial), buf.shape), buf)
         w = w.reshape((-1,) + (1,) * (v.ndim - 1))
         observed[r.field] = r.combine((1.0 - w) * v[:n] + w * v[n:], scene)
+    if plan.interface == "momentum":  # b at given times as the records: linear between steps
+        steps_t = jnp.arange(every_b.shape[0], dtype=dtype) * dt
+        for field, times in (("snapshot_b", plan.snapshot_times),
+                             ("sample_b", plan.sample_times)):
+            if field in observed:
+                observed[field] = jnp.interp(jnp.asarray(times, dtype), steps_t, every_b)
     for r in windows:  # the momentum means, from M of every step
         observed[r.field] = r.of_steps(M, dt, plan.t_end / plan.n_steps, scene)
     return Solution.build(
