@@ -232,7 +232,11 @@ class Killed(Exception):
 
 
 def test_resume_continues_a_killed_run_exactly(tmp_path):
-    campaign = load_campaign(campaign_file(tmp_path))
+    # b at the data times (interface_window = 0): the checkpoint and the resume do not depend
+    # on the observable, and the three fits here compile their misfit three times (the windowed
+    # default took 260 s of the suite's two workers; its fits are tested above)
+    text = CAMPAIGN.replace("nz = 20\n", "nz = 20\ninterface_window = 0\n")
+    campaign = load_campaign(campaign_file(tmp_path, text))
     whole = calibrate(campaign, json_path=tmp_path / "whole.json", log=lambda m: None)
 
     def kill_after_two(message):
