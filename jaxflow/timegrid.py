@@ -123,7 +123,8 @@ class Plan:
     "eq31" (see :mod:`jaxflow.observables`; "tracked" for the moving-interface scheme), or
     "momentum": b of the momentum balance dM/dt = -S (h - b) over each step (projection scheme,
     a source constant in depth, track_lowest), within a cell of the fine-grid b up to the stop
-    where the reconstruction from U is 3-4 cells off (``docs/derivatives.md``);
+    where the reconstruction from U is 3-4 cells off (``docs/derivatives.md``; in float32 its
+    round-off, M's change over a step divided by S dt, is 0.002 cell at nz = 50, 0.06 at 200);
     stepping: "explicit" (eq. 29 under eq. 30) or "implicit" (backward Euler and an exact obstacle
     solve, any courant) for the projection scheme; block: steps per block of the projection
     driver, dividing n_steps (a multiple of record_every unless track_lowest; see
