@@ -537,8 +537,14 @@ MODEL_WIDTH_ITERATIONS = 2
 #: widths, and with them the misfit, rough at relative parameter steps below 1e-3 (the Taylor
 #: remainder of tests/test_calibration.py fell with order 1.4 instead of 2 at nz = 20)
 FIT_SPAN = 4.0
-#: ... and the numbers of b each time gathers, about (WindowedInterface.stride)
+#: ... and the numbers of b each time gathers for those fits, about (WindowedInterface.stride)
 MODEL_POINTS = 512
+#: Nodes of the mean over a window whose width the model chose, where its steps are taken in
+#: strides: M interpolated between steps at nodes that move with the window (on the fixed grid
+#: of strides the d b(0.3 s)/d nu error stopped falling at nz = 400: 0.048% against 0.012% with
+#: every step, and rose to 0.079% at 800). 193 nodes: the midpoint weights' variance, their
+#: spread within an interval included, exceeds HANN_VARIANCE by 7e-5 relative (97: 2.8e-4)
+MODEL_NODES = 193
 #: WindowedInterface's nodes per window, by method (measured: docs/derivatives.md)
 WINDOW_POINTS = {"momentum": 25, "profile": 97}
 
@@ -660,9 +666,11 @@ class WindowedInterface(Interface):
         the weight (smooth, vanishing at the window's ends with its slope) over every step in it.
         dt [s] may be traced (an adaptive plan: the weights follow the steps, continuously);
         dt_min [s], a number, bounds it from below and fixes the steps gathered per window.
-        With ``travel`` > 0 the steps are taken :meth:`stride` at a time, b of the balance over
-        each stride (the mean of its steps' b, exactly) at the stride's midpoint: each time
-        gathers at most about MODEL_POINTS numbers however wide its widest window."""
+        With ``travel`` > 0 the steps are taken :meth:`stride` at a time for the fits that
+        choose the widths, b of the balance over each stride (the mean of its steps' b,
+        exactly) at the stride's midpoint: each time gathers at most about MODEL_POINTS numbers
+        however wide its widest window; where a stride holds more than one step the mean itself
+        is then taken on MODEL_NODES nodes that move with the window (:func:`_nodes_mean`)."""
         t = np.asarray(self.times, float)
         half = np.minimum(np.asarray(self.half_width, float) * np.ones_like(t), t)
         dtype = M.dtype
@@ -686,10 +694,16 @@ class WindowedInterface(Interface):
             return x, jnp.where(jnp.any(c > 0.0, axis=1, keepdims=True), c, tent)
 
         width = jnp.asarray(np.where(half > 0, half, 1.0), dtype)
-        if self.travel > 0.0:
-            width = self._model_widths(width, weights, b_k, m * dt)
-        c = weights(width)[1]
-        b = jnp.sum(c * b_k, axis=1) / jnp.sum(c, axis=1)
+        if m > 1:  # nodes that move with each window, not the fixed grid of strides
+            times = jnp.asarray(t, dtype)
+            width = self._model_widths(
+                width, lambda span: _node_intervals(M, dt, times, span, scene), dt)
+            x, c, b_j = _node_intervals(M, dt, times, width, scene)
+        else:
+            if self.travel > 0.0:
+                width = self._model_widths(width, lambda span: (*weights(span), b_k), dt)
+            c, b_j = weights(width)[1], b_k
+        b = jnp.sum(c * b_j, axis=1) / jnp.sum(c, axis=1)
         return jnp.where(jnp.asarray(half > 0.0), b, scene.b0)
 
     def stride(self, steps):
@@ -701,7 +715,7 @@ class WindowedInterface(Interface):
         d b(0.3 s)/d nu went from 0.031 to 0.040%)."""
         return max(1, steps // MODEL_POINTS) if self.travel > 0.0 else 1
 
-    def _model_widths(self, widest, weights, b_k, step):
+    def _model_widths(self, widest, sample, step):
         """Half-widths [s] from the model's own interface (``travel`` > 0): the w that gives
         1/w^2 = (b'/travel)^2 + HANN_VARIANCE |b''| / (2 bias) + 1/w_max^2, w_max =
         ``half_width``, with b' and b'' of the weighted least-squares quadratic through the b_k
@@ -713,8 +727,9 @@ class WindowedInterface(Interface):
         widths, and the means, differentiable functions of the parameters: the widths follow
         the run, not the data. Each width is then sqrt(w^2 + (3 step)^2), ``step`` [s] the
         spacing of the b_k, so that a window spans at least six of them, with w_max^2 -
-        (3 step)^2 in place of w_max^2 above so that it stays within ``half_width``."""
-        dtype = b_k.dtype
+        (3 step)^2 in place of w_max^2 above so that it stays within ``half_width``.
+        ``sample(span)``: (x, c, b) of the fit over t +- span, b at x half-spans, weights c."""
+        dtype = widest.dtype
         inverse_bias = 1.0 / (np.asarray(self.bias, float) * np.ones(len(self.times)))
         cap = 0.5 * HANN_VARIANCE * jnp.asarray(inverse_bias, dtype)  # [1/(m s^2)]
         least = (3.0 * step) ** 2
@@ -722,7 +737,7 @@ class WindowedInterface(Interface):
         e = 1e-3 * floor / jnp.where(cap > 0.0, cap, 1.0)  # a curvature [m/s^2] of no effect
         span = widest  # of the fit
         for _ in range(MODEL_WIDTH_ITERATIONS):
-            x, c = weights(span)
+            x, c, b_k = sample(span)
             # a window of fewer than three b (a time within the first steps) fits no quadratic:
             # there the width is the widest one (both terms 0), and the fit is made with weights
             # 1 only to keep its derivative finite
@@ -767,6 +782,26 @@ class WindowedInterface(Interface):
         step = jnp.asarray(np.where(empty, 1.0, span), dtype)
         b = from_balance(scene, M[:, 1:] - M[:, :-1], S, step) @ jnp.asarray(c, dtype)
         return jnp.where(jnp.asarray(empty[:, 0]), scene.b0, b)
+
+
+def _node_intervals(M, dt, t, width, scene):
+    """(x, c, b) over t +- width [s] on MODEL_NODES nodes spread evenly over each window, which
+    move with its width, continuously: b of the balance over each interval between nodes, M
+    linear between steps (b constant within a step, as the steps give it; M[k] at k dt),
+    exactly; x its midpoint in half-widths, c the Hann weight there."""
+    n = M.shape[0] - 1
+    dtype = M.dtype
+    x = jnp.linspace(-1.0, 1.0, MODEL_NODES, dtype=dtype)
+    nodes = jnp.clip(t[:, None] + width[:, None] * x[None], 0.0, n * dt)
+    at = nodes / dt
+    k = jnp.clip(jnp.floor(jax.lax.stop_gradient(at)), 0, n - 1).astype(jnp.int32)
+    M_at = M[k] + (at - k.astype(dtype)) * (M[k + 1] - M[k])
+    span = jnp.diff(nodes, axis=1)
+    mid = 0.5 * (nodes[:, 1:] + nodes[:, :-1])
+    b = from_balance(scene, jnp.diff(M_at, axis=1), scene.source_at(mid, 0.0),
+                     jnp.where(span > 0.0, span, 1.0))
+    x_mid = jnp.broadcast_to(0.5 * (x[1:] + x[:-1]), b.shape)
+    return x_mid, jnp.cos(0.5 * jnp.pi * x_mid) ** 2, b
 
 
 def from_balance(scene, dM, S, span):

@@ -373,18 +373,18 @@ def test_the_momentum_interface_is_within_a_cell_up_to_the_stop():
 
 def test_the_model_chooses_each_window_from_its_own_b():
     # M of every step made from an exact parabola b(t) = 4 mm + c (t - 0.31 s)^2 through the
-    # balance M_{k+1} - M_k = S dt (b(t_{k+1/2}) - h). The mean takes the steps m at a time
-    # (WindowedInterface.stride): b over each stride is the parabola at its midpoint plus
-    # c (m dt)^2 / 12, so the weighted quadratic fits of the width rule
-    # (WindowedInterface._model_widths) are exact, and each window's mean less b(t) is
-    # c (HANN_VARIANCE w^2 + (m dt)^2 / 12), to the Riemann sum of the weight over the strides
-    # of a half-window (33 to 256 here: up to 8.6e-4 relative in w, measured, at 33). That gives
-    # the width w each window took, against the rule's closed form 1/w^2 = (b'/travel)^2 +
-    # HANN_VARIANCE |b''| / (2 bias) + 1/(w_max^2 - (3 m dt)^2), then w^2 + (3 m dt)^2 (rtol
-    # 1e-3, below each term's share: the floor's 1/w_max^2 moves w by 0.8-10% away from the
-    # vertex, the (3 m dt)^2 by 0.2-0.4% at four times; the curvature's e, 1e-3 of the cap's, by
-    # 1e-9). Where b moves the
-    # window is travel / |b'| wide, and it never biases b by more than ``bias``.
+    # balance M_{k+1} - M_k = S dt (b(t_{k+1/2}) - h). Its windows span more than MODEL_POINTS
+    # steps, so the fits of the width rule (WindowedInterface._model_widths) and the mean take
+    # b between MODEL_NODES nodes that move with each window (observables._node_intervals): b
+    # over each interval is the parabola at its midpoint plus a constant c (interval)^2 / 12, so
+    # the weighted quadratic fits are exact, and each window's mean less b(t) is c w^2 times the
+    # nodes' variance of the Hann weight, 7e-5 above HANN_VARIANCE (the steps' own midpoints
+    # add c dt^2 / 12, 1e-6 of it here). That gives the width w each window took, against the
+    # rule's closed form 1/w^2 = (b'/travel)^2 + HANN_VARIANCE |b''| / (2 bias) +
+    # 1/(w_max^2 - (3 dt)^2), then w^2 + (3 dt)^2 (rtol 1e-3, below each term's share: the
+    # floor's 1/w_max^2 moves w by 0.8-10% away from the vertex; the curvature's e, 1e-3 of the
+    # cap's, by 1e-9). Where b moves the window is travel / |b'| wide, and it never biases b by
+    # more than ``bias`` (to the nodes' 7e-5).
     import math
 
     from jaxflow.observables import HANN_VARIANCE, WindowedInterface
@@ -396,21 +396,20 @@ def test_the_model_chooses_each_window_from_its_own_b():
     times = (0.05, 0.12, 0.2, 0.27, 0.31, 0.35, 0.45, 0.6, 0.65, 0.7)
     travel, bias, widest = 1e-4, 1e-4, 0.05
     obs = WindowedInterface(times, "w", half_width=widest, travel=travel, bias=bias)
-    m = obs.stride(math.ceil(2.0 * widest / dt) + 2)
-    assert m > 1  # the strides are tested too
+    assert obs.stride(math.ceil(2.0 * widest / dt) + 2) > 1  # the path of the nodes
     with jax.enable_x64(True):
         mean = np.asarray(obs.of_steps(jnp.asarray(M), dt, dt, scene))
     t = np.asarray(times)
     seen = mean - (0.004 + c * (t - 0.31) ** 2)
     assert np.all(seen <= bias * (1 + 1e-4)), seen / bias
-    step = m * dt
-    width = np.sqrt((seen / c - step**2 / 12.0) / HANN_VARIANCE)
+    step = dt
+    width = np.sqrt(seen / c / HANN_VARIANCE)
     slope = 2.0 * c * (t - 0.31)
     inverse = ((slope / travel) ** 2 + HANN_VARIANCE * 2.0 * c / (2.0 * bias)
                + 1.0 / (np.minimum(widest, t) ** 2 - (3 * step) ** 2))
     np.testing.assert_allclose(width, np.sqrt(1.0 / inverse + (3 * step) ** 2), rtol=1e-3)
     # where the travel term exceeds 25 times the other two, w = travel / |b'| to 1/50 (and the
-    # (3 m dt)^2, 0.3% here): rtol 0.025
+    # (3 dt)^2): rtol 0.025
     others = HANN_VARIANCE * c / bias + 1.0 / np.minimum(widest, t) ** 2
     moving = (slope / travel) ** 2 > 25.0 * others
     assert moving.sum() >= 3
