@@ -588,9 +588,9 @@ class WindowedInterface(Interface):
     (scheme 'projection' only: the exact scheme's b has no wiggle to average and is refused a
     width it cannot choose). Widths from the model need no estimate of the interface's speed
     and follow it as the parameters move, smoothly: d b(0.3 s)/d nu at 1.5 cells (22 deg,
-    nu = 5e-5) is 0.27, 0.097, 0.040% from the smooth reference at nz = 50, 100, 200 (0.22,
-    0.091, 0.029% with the width fixed at the measured speed, ``docs/derivatives.md``;
-    ``tests/test_derivatives.py``).
+    nu = 5e-5) is 0.30, 0.10, 0.030, 0.012, 0.0037% from the smooth reference at nz = 50, 100,
+    200, 400, 800 (0.23, 0.091, 0.029, 0.012, 0.004% with the width fixed at the measured
+    speed; ``benchmarks/derivatives.py``, ``tests/test_derivatives.py``).
 
     ``half_width`` [s] (> 0; one for all times or one per time), ``points``: nodes per window
     (odd, >= 5; default :data:`WINDOW_POINTS` of the method; the projection scheme's momentum
@@ -711,8 +711,8 @@ class WindowedInterface(Interface):
         1 with the half-widths as given; with ``travel`` > 0, steps // MODEL_POINTS (at least
         1): the widest window a width may take is far wider than the width the model chooses
         where b moves, and every step of it cost the twin's Jacobian 18.5 times that of b at the
-        data times, with strides 3.1 times (``docs/window_cost.md``; the nz = 200 error of
-        d b(0.3 s)/d nu went from 0.031 to 0.040%)."""
+        data times (``docs/window_cost.md``). Above 1, the fits and the mean take b between
+        MODEL_NODES nodes that move with each window instead (:func:`_node_intervals`)."""
         return max(1, steps // MODEL_POINTS) if self.travel > 0.0 else 1
 
     def _model_widths(self, widest, sample, step):
