@@ -537,13 +537,13 @@ MODEL_WIDTH_ITERATIONS = 2
 #: widths, and with them the misfit, rough at relative parameter steps below 1e-3 (the Taylor
 #: remainder of tests/test_calibration.py fell with order 1.4 instead of 2 at nz = 20)
 FIT_SPAN = 4.0
-#: ... and the numbers of b each time gathers for those fits, about (WindowedInterface.stride)
+#: ... every step of a widest window up to about this many steps (WindowedInterface.stride);
 MODEL_POINTS = 512
-#: Nodes of the mean over a window whose width the model chose, where its steps are taken in
-#: strides: M interpolated between steps at nodes that move with the window (on the fixed grid
-#: of strides the d b(0.3 s)/d nu error stopped falling at nz = 400: 0.048% against 0.012% with
-#: every step, and rose to 0.079% at 800). 193 nodes: the midpoint weights' variance, their
-#: spread within an interval included, exceeds HANN_VARIANCE by 7e-5 relative (97: 2.8e-4)
+#: ... beyond, M interpolated between steps at this many nodes that move with each window, for
+#: the fits and the mean (on a fixed grid of strides of steps the d b(0.3 s)/d nu error stopped
+#: falling at nz = 400: 0.048% against 0.012%, and rose to 0.079% at 800). 193 nodes: the
+#: midpoint weights' variance, their spread within an interval included, exceeds HANN_VARIANCE
+#: by 7e-5 relative (97: 2.8e-4)
 MODEL_NODES = 193
 #: WindowedInterface's nodes per window, by method (measured: docs/derivatives.md)
 WINDOW_POINTS = {"momentum": 25, "profile": 97}
@@ -572,10 +572,10 @@ class WindowedInterface(Interface):
       pointwise reconstruction), and it stays within a fraction of a cell up to the stop
       (``docs/derivatives.md``). The projection scheme sums over every step in the window
       (:meth:`of_steps`, from M after each step, one number per step that the driver keeps
-      anyway), so it takes no nodes; each time gathers the steps of its widest window, with
-      ``travel`` > 0 :meth:`stride` at a time (the Jacobian of the twin campaign: 1.6 times
-      that of b at the data times with widths as given, 3.1 times with widths from the model
-      within a quarter of each curve's span, ``docs/window_cost.md``); the exact scheme sums
+      anyway), so it takes no nodes; each time gathers the steps of its widest window, or,
+      with ``travel`` > 0 and a widest window of many steps, M at MODEL_NODES nodes that move
+      with it (the Jacobian of the twin campaign: 1.6 times that of b at the data times with
+      widths as given, ``docs/window_cost.md``); the exact scheme sums
       over :meth:`nodes`. Sources varying in
       depth (side walls) are refused; with a source varying in time, S must keep away from 0
       within each window.
@@ -666,40 +666,36 @@ class WindowedInterface(Interface):
         the weight (smooth, vanishing at the window's ends with its slope) over every step in it.
         dt [s] may be traced (an adaptive plan: the weights follow the steps, continuously);
         dt_min [s], a number, bounds it from below and fixes the steps gathered per window.
-        With ``travel`` > 0 the steps are taken :meth:`stride` at a time for the fits that
-        choose the widths, b of the balance over each stride (the mean of its steps' b,
-        exactly) at the stride's midpoint: each time gathers at most about MODEL_POINTS numbers
-        however wide its widest window; where a stride holds more than one step the mean itself
-        is then taken on MODEL_NODES nodes that move with the window (:func:`_nodes_mean`)."""
+        With ``travel`` > 0 and a widest window of more than about MODEL_POINTS steps
+        (:meth:`stride` > 1), the fits that choose the widths and the mean take b between
+        MODEL_NODES nodes that move with each window instead (:func:`_node_intervals`): each
+        time gathers about 3 x 2 x MODEL_NODES numbers however wide its widest window."""
         t = np.asarray(self.times, float)
         half = np.minimum(np.asarray(self.half_width, float) * np.ones_like(t), t)
         dtype = M.dtype
         n = M.shape[0] - 1  # steps recorded
         G = int(min(n, math.ceil(2.0 * float(half.max(initial=0.0)) / dt_min) + 2))
-        m = self.stride(G)
-        J = min(-(-G // m), n // m)  # strides gathered per time
-        k0 = jnp.clip(jnp.floor(jnp.asarray(t - half, dtype) / dt), 0,
-                      n - J * m).astype(jnp.int32)
-        k = k0[:, None] + m * jnp.arange(J, dtype=jnp.int32)[None]  # (times, J) k -> k + m
-        mid = (k.astype(dtype) + 0.5 * m) * dt
-        offset = mid - jnp.asarray(t, dtype)[:, None]
-        b_k = from_balance(scene, M[k + m] - M[k], scene.source_at(mid, 0.0), m * dt)
-        # a window that holds no midpoint (narrower than a stride): b of the two strides around
-        # t, interpolated linearly
-        tent = jnp.maximum(1.0 - jnp.abs(offset) / (m * dt), 0.0)
-
-        def weights(width):
-            x = offset / width[:, None]
-            c = jnp.where(jnp.abs(x) < 1.0, jnp.cos(0.5 * jnp.pi * x) ** 2, 0.0)
-            return x, jnp.where(jnp.any(c > 0.0, axis=1, keepdims=True), c, tent)
-
         width = jnp.asarray(np.where(half > 0, half, 1.0), dtype)
-        if m > 1:  # nodes that move with each window, not the fixed grid of strides
+        if self.stride(G) > 1:  # nodes that move with each window, not every step of it
             times = jnp.asarray(t, dtype)
             width = self._model_widths(
                 width, lambda span: _node_intervals(M, dt, times, span, scene), dt)
-            x, c, b_j = _node_intervals(M, dt, times, width, scene)
-        else:
+            _, c, b_j = _node_intervals(M, dt, times, width, scene)
+        else:  # every step of the widest window
+            k = jnp.clip(jnp.floor(jnp.asarray(t - half, dtype) / dt), 0, n - G).astype(
+                jnp.int32)[:, None] + jnp.arange(G, dtype=jnp.int32)[None]  # (times, G)
+            mid = (k.astype(dtype) + 0.5) * dt
+            offset = mid - jnp.asarray(t, dtype)[:, None]
+            b_k = from_balance(scene, M[k + 1] - M[k], scene.source_at(mid, 0.0), dt)
+            # a window that holds no midpoint (narrower than a step): b of the two steps around
+            # t, interpolated linearly
+            tent = jnp.maximum(1.0 - jnp.abs(offset) / dt, 0.0)
+
+            def weights(width):
+                x = offset / width[:, None]
+                c = jnp.where(jnp.abs(x) < 1.0, jnp.cos(0.5 * jnp.pi * x) ** 2, 0.0)
+                return x, jnp.where(jnp.any(c > 0.0, axis=1, keepdims=True), c, tent)
+
             if self.travel > 0.0:
                 width = self._model_widths(width, lambda span: (*weights(span), b_k), dt)
             c, b_j = weights(width)[1], b_k
@@ -707,12 +703,11 @@ class WindowedInterface(Interface):
         return jnp.where(jnp.asarray(half > 0.0), b, scene.b0)
 
     def stride(self, steps):
-        """Steps taken together by :meth:`of_steps` where a window may span ``steps`` steps:
-        1 with the half-widths as given; with ``travel`` > 0, steps // MODEL_POINTS (at least
-        1): the widest window a width may take is far wider than the width the model chooses
-        where b moves, and every step of it cost the twin's Jacobian 18.5 times that of b at the
-        data times (``docs/window_cost.md``). Above 1, the fits and the mean take b between
-        MODEL_NODES nodes that move with each window instead (:func:`_node_intervals`)."""
+        """Above 1 where :meth:`of_steps` takes M at nodes instead of every step of a window
+        that may span ``steps`` steps: 1 with the half-widths as given; with ``travel`` > 0,
+        steps // MODEL_POINTS (at least 1): the widest window a width may take is far wider
+        than the width the model chooses where b moves, and every step of it cost the twin's
+        Jacobian 18.5 times that of b at the data times (``docs/window_cost.md``)."""
         return max(1, steps // MODEL_POINTS) if self.travel > 0.0 else 1
 
     def _model_widths(self, widest, sample, step):
