@@ -161,11 +161,7 @@ def make_plan(scene, s):
     """The projection scheme's :class:`~jaxflow.timegrid.Plan` from the common settings ``s``
     (:class:`~jaxflow.timegrid.Settings`): whole blocks of steps reaching t_end, the CFL step of
     eq. (30) fixed (or, adaptive, computed at run time; the plan then fixes the most blocks)."""
-    if s.interface == "momentum" and (scene.source.depth_dependent or not s.track_lowest):
-        raise ValueError("interface = 'momentum' needs a source constant in depth and "
-                         "track_lowest = True (the balance dM/dt = -S (h - b) of every step); "
-                         f"got source {scene.source!r:.80}, track_lowest = {s.track_lowest}; "
-                         "valid here: interface = 'continuous', 'eq32' or 'eq31'")
+    _check_momentum_interface(s.interface, scene, s.track_lowest)
     if s.stepping == "implicit" and not scene.rheology.uniform:
         raise ValueError(f"stepping = 'implicit' supports rheology 'constant' only; got "
                          f"'{scene.rheology.name}' (use stepping = 'explicit')")
@@ -408,6 +404,15 @@ def _needed_steps(times, dt, n_last):
     return jnp.concatenate([lo, lo + 1]), lo
 
 
+def _check_momentum_interface(interface, scene, track_lowest):
+    """interface = 'momentum' needs the balance dM/dt = -S (h - b) of every step."""
+    if interface == "momentum" and (scene.source.depth_dependent or not track_lowest):
+        raise ValueError("interface = 'momentum' needs a source constant in depth and "
+                         "track_lowest = True (the balance dM/dt = -S (h - b) of every step); "
+                         f"got source {scene.source!r:.80}, track_lowest = {track_lowest}; "
+                         "valid here: interface = 'continuous', 'eq32' or 'eq31'")
+
+
 def _run(scene, plan):
     dtype = jnp.dtype(plan.dtype)
     scene = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), scene)
@@ -426,9 +431,7 @@ def _run(scene, plan):
         raise ValueError("WindowedInterface: method = 'momentum' needs a source constant in "
                          "depth (the balance dM/dt = -S (h - b)); use method = 'profile'")
     balance = plan.track_lowest and not scene.source.depth_dependent
-    if plan.interface == "momentum" and not balance:
-        raise ValueError("interface = 'momentum' needs a source constant in depth and "
-                         "track_lowest = True; valid here: 'continuous', 'eq32' or 'eq31'")
+    _check_momentum_interface(plan.interface, scene, plan.track_lowest)  # a plan made elsewhere
     stepwise = balance or bool(windows)
     # interface "momentum": the records are b of the balance; U is reconstructed as "continuous"
     interface = BATCHED_INTERFACES.get(plan.interface, BATCHED_INTERFACES["continuous"])
