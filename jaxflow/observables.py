@@ -326,7 +326,9 @@ def lowest_of_balance(b, dt, span, fallback, iterations=4):
     2.2 and 1.1%, and converged no better. The samples themselves carry the defect: at nz = 100
     b_min passes the face at 3.0 mm between nu = 5.06e-5 and 5.067e-5 m^2/s, and there the
     derivative of every such estimate jumps (by a factor 2 for the cubic fit) — the cells the
-    lowest interface stops in change, and with them the discrete trajectory after it.
+    lowest interface stops in change, and with them the discrete trajectory after it. An
+    estimate in the parameters does converge: :func:`jaxflow.smoothing.smoothed`
+    (``docs/smoothed_derivatives.md``).
 
     t_c is the vertex of the weighted quadratic fit (:func:`_quadratic_fit`) over +-``span``
     steps around it, found by the chord method from the lowest sample and differentiated

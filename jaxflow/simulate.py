@@ -22,7 +22,7 @@ def simulate(scene, *, plan=None, **settings):
 
     To differentiate with respect to scene parameters, build the plan from concrete values first
     and pass it: ``p = jaxflow.plan(scene)``, then
-    ``jax.grad(lambda nu: simulate(scene_of(nu), plan=p).b.mean())``.
+    ``jax.grad(lambda nu: simulate(scene_of(nu), plan=p).b[:500].mean())``.
     The derivative is that of the discrete solution on the fixed time grid of ``p``.
     """
     if plan is None:

@@ -19,13 +19,16 @@ class Solution:
     """Observables of one run (SI units).
 
     t: record times [s], shape (R+1,), starting at 0 (one per step, not uniform, for the
-    moving-interface scheme); b: interface position at t [m] (reconstructed from U by eq. 32 for
-    the projection scheme, tracked by the moving-interface scheme, eq. 16 for the exact one);
+    moving-interface scheme); b: interface position at t [m] (projection scheme: of the momentum
+    balance of each step or reconstructed from U by eq. 32, ``plan.interface``; tracked by the
+    moving-interface scheme, eq. 16 for the exact one);
     t_stop: the time the whole layer comes to rest for good, located by a dense output near its
     step [s], +inf if it has not stopped by the end; t_c, b_min: time [s] and value [m] of the
     lowest interface (on the bed, b_min = 0 and t_c the middle of the time there; for the
     projection scheme, from the momentum balance of every step where the source is constant in
-    depth: :func:`~jaxflow.observables.lowest_of_balance`);
+    depth: :func:`~jaxflow.observables.lowest_of_balance`; their ``jax.grad`` is the grid's,
+    off the model's by 20-50% for t_c at any nz: differentiate them through
+    :func:`jaxflow.smoothing.smoothed`, whose error falls with the grid);
     Z: cell centres [m], shape (nz,); snapshot_times [s], shape
     (K,); U: velocity profiles at snapshot_times [m/s], shape (K, nz), linearly interpolated between
     steps; snapshot_b: interface position at snapshot_times [m], shape (K,), as b(t) recorded at
@@ -38,8 +41,9 @@ class Solution:
     profiles, as snapshot_b), None for schemes that do not take them (their derivative with
     respect to the parameters jumps each time the interface crosses a cell: 6-9% rms error for
     d b(0.3 s)/d nu at every nz, ``docs/derivatives.md``; to differentiate b at given times,
-    observe :class:`~jaxflow.observables.WindowedInterface` with ``travel``, whose error falls
-    with the grid); dt: the time step taken
+    observe :class:`~jaxflow.observables.WindowedInterface` with ``travel``, or smooth it in the
+    parameters, :func:`jaxflow.smoothing.smoothed`: both errors fall with the grid); dt: the
+    time step taken
     [s] (projection: computed from the parameters evaluated; None otherwise);
     observed: the results of the plan's own observations (``Plan.observe``,
     :class:`~jaxflow.observables.AtTimes`), by field name.

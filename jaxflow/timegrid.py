@@ -33,7 +33,7 @@ DT0 = 1e-4  # s: first (and largest) step of the moving-interface scheme, sectio
 MAX_STEPS = 5_000_000  # a longer projection run is refused (memory for b(t), and hours of CPU)
 SCHEMES_ALLOWED = ("auto", "analytic", "projection", "moving-interface")
 DTYPES = ("float64", "float32")
-INTERFACE_CHOICES = ("continuous", "eq32", "eq31", "momentum")
+INTERFACE_CHOICES = ("auto", "continuous", "eq32", "eq31", "momentum")
 STEPPINGS = ("explicit", "implicit")
 MAX_IMPLICIT_COURANT = 1e6  # 2 nu dt / dZ^2 of an implicit step; beyond, dt is set by t_end alone
 BLOCK_STEPS = 64  # steps per block of the projection driver (observables computed per block)
@@ -119,12 +119,16 @@ class Plan:
     record_every: the interface is recorded every this many steps; snapshot_times: times [s] of
     the U(Z) profiles; dtype: "float64" or "float32"; courant: 2 nu_max dt / dZ^2 at the planned
     viscosity bound (projection), or the CFL number of eq. (25) (moving-interface); interface:
-    reconstruction of b from U, "continuous" (default, differentiable form of eq. 32), "eq32" or
-    "eq31" (see :mod:`jaxflow.observables`; "tracked" for the moving-interface scheme), or
     "momentum": b of the momentum balance dM/dt = -S (h - b) over each step (projection scheme,
     a source constant in depth, track_lowest), within a cell of the fine-grid b up to the stop
     where the reconstruction from U is 3-4 cells off (``docs/derivatives.md``; in float32 its
-    round-off, M's change over a step divided by S dt, is 0.002 cell at nz = 50, 0.06 at 200);
+    round-off, M's change over a step divided by S dt, is 0.002 cell at nz = 50, 0.06 at 200),
+    or a reconstruction of b from U, "continuous" (differentiable form of eq. 32), "eq32" or
+    "eq31" (see :mod:`jaxflow.observables`; "tracked" for the moving-interface scheme, "exact"
+    for the analytic one). "auto" (the default of :func:`plan`) is "momentum" where it applies,
+    the source is also constant in time (near S = 0 the balance divides M's change by a
+    vanishing S dt) and the dtype float64 (M's round-off over S dt: 5e-15 m at nz = 200, where
+    float32's 0.06 cell is a thousand times the reconstruction's), "continuous" otherwise;
     stepping: "explicit" (eq. 29 under eq. 30) or "implicit" (backward Euler and an exact obstacle
     solve, any courant) for the projection scheme; block: steps per block of the projection
     driver, dividing n_steps (a multiple of record_every unless track_lowest; see
@@ -240,7 +244,7 @@ def check_plan(scene, plan):
 
 @x64
 def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapshots=None,
-         courant=None, record_every=None, dtype=None, interface="continuous", dt_max=DT0,
+         courant=None, record_every=None, dtype=None, interface="auto", dt_max=DT0,
          stepping=None, samples=(), adaptive=False, track_lowest=True, observe=()) -> Plan:
     """Fix the scheme, grid and time steps for a concrete, validated scene.
 
@@ -254,7 +258,8 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
     courant: 2 nu_max dt/dZ^2, in (0, 1] for explicit steps (eq. 30), up to 1e6 for implicit ones;
     record_every: record b every this many steps; stepping: "explicit" or "implicit" (projection
     scheme, constant viscosity);
-    dtype: "float64" or "float32"; interface: "continuous", "eq32", "eq31" or "momentum";
+    dtype: "float64" or "float32"; interface: "auto" (momentum where it applies, see
+    :class:`Plan`), "momentum", "continuous", "eq32" or "eq31";
     dt_max: largest time step of the moving-interface scheme [s] (its first step, section 4.1);
     adaptive, track_lowest: see :class:`Plan` (projection scheme); observe: further
     observations (:class:`~jaxflow.observables.AtTimes`), their times within [0, t_end]; the

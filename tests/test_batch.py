@@ -61,7 +61,7 @@ def test_c_and_numpy_references_run_the_same_scheme(tmp_path):
     # The benchmark's C and NumPy loops must reproduce the jitted b(t) and t_stop: identical
     # arithmetic up to the order of the sums, so 1e-12 m and 1e-12 s.
     scene = bench.default_scene()
-    plan = jf.plan(scene, nz=60)
+    plan = jf.plan(scene, nz=60, interface="continuous")  # the loops reconstruct b from U
     sol = jf.simulate(scene, plan=plan)
     b_np, t_np = bench.run_numpy(scene, plan)
     n = len(b_np)

@@ -53,6 +53,12 @@ MONOTONE_ULPS = 16
 # ROUNDOFF scales them to a dtype: 1 for float32, eps64 / eps32 = 2e-9 for float64.
 F32_RMS_B, F32_MAX_B, F32_T_REL, F32_GRAD_REL = 1e-6, 1e-5, 1e-5, 1e-3
 ROUNDOFF = {"float32": 1.0, "float64": EPS["float64"] / EPS["float32"]}
+# Runs compared to rounding take the same interface in both dtypes, and the one these bounds were
+# measured on: the reconstruction from U. The default in float64 (interface "auto": the momentum
+# balance) divides M's change over a step by S dt, so its round-off is eps |M| / (S dt), 5e-15 m
+# at nz = 200, against 1e-18 m for the reconstruction; its float32 round-off is in
+# tests/test_derivatives.py.
+ROUNDING = {"interface": "continuous"}
 
 
 def assert_invariants(sol, h, dtype):
@@ -115,7 +121,7 @@ def interface_samples(sol, times):
 @functools.cache
 def default_run(dtype):
     sol, grad = run_with_gradient(lambda nu: scene(rheology=jf.ConstantViscosity(nu)), 5e-5,
-                                  lambda s: s.t_stop, dtype=dtype)
+                                  lambda s: s.t_stop, dtype=dtype, **ROUNDING)
     return sol, grad
 
 
@@ -419,7 +425,8 @@ def test_layer_thickness_similarity(lam, dtype):
     def scene_of(nu):
         return scene(h=0.02 * lam, b0=0.005 * lam, rheology=jf.ConstantViscosity(nu))
 
-    sol, grad = run_with_gradient(scene_of, 5e-5 * lam, lambda s: s.t_stop, dtype=dtype)
+    sol, grad = run_with_gradient(scene_of, 5e-5 * lam, lambda s: s.t_stop, dtype=dtype,
+                                  **ROUNDING)
     assert_invariants(sol, 0.02 * lam, dtype)
     assert sol.plan.n_steps == ref.plan.n_steps
     r = ROUNDOFF[dtype]
@@ -468,18 +475,22 @@ FINE_T_END = 0.01  # s: the erosion phase (b drops from 5 to 3.6 mm), 11136 step
 
 @functools.cache
 def short_reference(nz):
-    return jf.simulate(scene(), nz=nz, t_end=FINE_T_END)
+    return jf.simulate(scene(), nz=nz, t_end=FINE_T_END, **ROUNDING)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_finest_grid(dtype, record_property):
     nz = 2000
     sol, grad = run_with_gradient(lambda nu: scene(rheology=jf.ConstantViscosity(nu)), 5e-5,
-                                  lambda s: jnp.mean(s.b), dtype=dtype, nz=nz, t_end=FINE_T_END)
+                                  lambda s: jnp.mean(s.b), dtype=dtype, nz=nz, t_end=FINE_T_END,
+                                  **ROUNDING)
     assert_invariants(sol, 0.02, dtype)
     # Convergence continues to nz = 2000 (no round-off floor yet over 1.1e4 steps): the nz = 400
     # run is at least twice as close to it as the nz = 200 run (an order >= 1; measured ratio 4.2,
     # order ~2), and within half a cell of the nz = 400 grid (2.5e-5 m; measured 5.6e-6 m).
+    # The reconstruction (ROUNDING) in every run: the momentum b of the default, in float64, is
+    # closer at nz = 200 and 400 (7.0e-6 and 4.5e-6 m from nz = 2000) but converges at order 0.6
+    # over this erosion phase, where b falls like sqrt(t) and a step's mean lags its end.
     t, b = np.asarray(sol.t, float), np.asarray(sol.b, float)
     d200 = rms_on(t, b, short_reference(200).t, short_reference(200).b, FINE_T_END)
     d400 = rms_on(t, b, short_reference(400).t, short_reference(400).b, FINE_T_END)

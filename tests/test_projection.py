@@ -131,14 +131,14 @@ def test_mu_i_snapshot_b_is_b_of_the_interpolated_profile_at_its_own_interface(r
     from jaxflow.observables import interface_position, resolved_curvature
 
     scene = jf.Scene.from_degrees(22.0, 26.0, rheology=jf.MuI())
-    every_step = jf.simulate(scene, nz=60, record_every=1, t_end=1.6)
+    every_step = jf.simulate(scene, nz=60, record_every=1, t_end=1.6, interface="continuous")
     dt, h = every_step.plan.dt, float(scene.h)
     dz = h / 60
     recorded = (0.0, 0.3 * dt, 5 * dt, 6 * dt, 64 * dt, float(every_step.t_stop) + 30 * dt,
                 every_step.plan.t_end)
     between = (5.5 * dt, 63.2 * dt, 0.41, 0.410001)
     sol = jf.simulate(scene, nz=60, record_every=record_every, t_end=1.6,
-                      snapshots=recorded + between)
+                      snapshots=recorded + between, interface="continuous")
     b = np.asarray(sol.snapshot_b)
     expected = np.interp(recorded, np.asarray(every_step.t), np.asarray(every_step.b))
     np.testing.assert_allclose(b[:len(recorded)], expected, rtol=0, atol=1e-9)
@@ -228,8 +228,8 @@ def test_float32_agrees_with_float64(record_property):
     # hundredth of a cell; 1e-5 relative in t_stop) sit an order above that estimate; measured:
     # about 1e-8 m and 1e-6.
     scene = viscous()
-    s64 = jf.simulate(scene, nz=200)
-    s32 = jf.simulate(scene, nz=200, dtype="float32")
+    s64 = jf.simulate(scene, nz=200, interface="continuous")  # the same b in both (auto:
+    s32 = jf.simulate(scene, nz=200, dtype="float32", interface="continuous")  # by dtype)
     assert s32.b.dtype == jnp.float32 and s32.U.dtype == jnp.float32
     db = rms_on(s64.t, s64.b, np.asarray(s32.t, float), np.asarray(s32.b, float),
                 0.9 * float(s64.t_stop))
@@ -255,7 +255,10 @@ def observables_of():
     @jax.jit
     def scalars(nu, delta):
         sol = jf.simulate(base.replace(rheology=jf.ConstantViscosity(nu), delta=delta), plan=plan)
-        return jnp.stack([jnp.mean(sol.b), sol.t_stop, sol.b_min, sol.b[len(sol.b) // 3],
+        # b over the first half: over a whole run past the stop its mean is h - M(0) / (S T) by
+        # the momentum balance (eq. 3 integrated), with no derivative in nu
+        return jnp.stack([jnp.mean(sol.b[:len(sol.b) // 2]), sol.t_stop, sol.b_min,
+                          sol.b[len(sol.b) // 3],
                           jnp.mean(sol.U[0])])
 
     return scalars, 5e-5, float(base.delta)
@@ -334,7 +337,7 @@ def test_memory_of_many_interface_samples_does_not_scale_with_the_grid():
     compiled = projection.solve.lower(scene, plan).compile()
     assert compiled.memory_analysis().temp_size_in_bytes < 2 * 20_000 * 200 * 8 / 2
     sol = jf.simulate(scene, plan=plan)
-    every = jf.simulate(scene, nz=200, t_end=0.75, snapshots=())
+    every = jf.simulate(scene, nz=200, t_end=0.75, snapshots=(), interface="continuous")
     expected = np.interp(times, np.asarray(every.t), np.asarray(every.b))
     np.testing.assert_allclose(np.asarray(sol.sample_b), expected, rtol=0, atol=1e-15)
 

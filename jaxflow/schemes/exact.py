@@ -43,7 +43,7 @@ def make_plan(scene, s):
     n_steps = s.record_every * math.ceil(RECORDS / s.record_every)
     return Plan(scheme=s.scheme, reason=s.reason, nz=s.nz, n_steps=n_steps, dt=s.t_end / n_steps,
                 record_every=s.record_every, snapshot_times=s.snapshot_times, dtype=s.dtype,
-                courant=0.0, interface=s.interface, t_end=s.t_end, stepping=s.stepping,
+                courant=0.0, interface="exact", t_end=s.t_end, stepping=s.stepping,
                 block=s.record_every, sample_times=s.sample_times, observe=s.observe)
 
 

@@ -161,7 +161,12 @@ def make_plan(scene, s):
     """The projection scheme's :class:`~jaxflow.timegrid.Plan` from the common settings ``s``
     (:class:`~jaxflow.timegrid.Settings`): whole blocks of steps reaching t_end, the CFL step of
     eq. (30) fixed (or, adaptive, computed at run time; the plan then fixes the most blocks)."""
-    _check_momentum_interface(s.interface, scene, s.track_lowest)
+    interface = s.interface
+    if interface == "auto":  # the momentum balance where S is one number, in float64
+        source = scene.source
+        balance = s.track_lowest and not (source.depth_dependent or source.time_dependent)
+        interface = "momentum" if balance and s.dtype == "float64" else "continuous"
+    _check_momentum_interface(interface, scene, s.track_lowest)
     if s.stepping == "implicit" and not scene.rheology.uniform:
         raise ValueError(f"stepping = 'implicit' supports rheology 'constant' only; got "
                          f"'{scene.rheology.name}' (use stepping = 'explicit')")
@@ -194,7 +199,7 @@ def make_plan(scene, s):
     return Plan(
         scheme=s.scheme, reason=s.reason, nz=nz, n_steps=n_steps, dt=dt,
         record_every=record_every, snapshot_times=s.snapshot_times, dtype=s.dtype,
-        courant=s.courant, interface=s.interface, t_end=t_end, stepping=s.stepping, block=block,
+        courant=s.courant, interface=interface, t_end=t_end, stepping=s.stepping, block=block,
         sample_times=s.sample_times, adaptive=s.adaptive, track_lowest=s.track_lowest,
         observe=s.observe,
     )
