@@ -26,7 +26,8 @@ def derivative_errors(nz, of_solution=lambda sol: (sol.t_stop,), t_end=1.0):
 
     def of(nu):
         return scene.replace(rheology=jf.ConstantViscosity(nu))
-    plan = jf.plan(of(1.05 * NU), nz=nz, t_end=t_end)
+    # b reconstructed from U, which of_solution may compare with the momentum balance's t_c, b_min
+    plan = jf.plan(of(1.05 * NU), nz=nz, t_end=t_end, interface="continuous")
     nus = NU * (1.0 + np.linspace(-0.05, 0.05, POINTS))
 
     def values(nu):
@@ -167,7 +168,9 @@ def windowed_b_derivative_error(nz, cells=3.0, method="momentum", points=None, m
     else:
         obs = WindowedInterface((0.3,), "bw", half_width=cells * dz / speed, points=points,
                                 method=method)
-    plan = jf.plan(of(1.2 * NU), nz=nz, t_end=0.5, samples=(0.3,), observe=(obs,))
+    # plain: b reconstructed from U, the pointwise b whose wiggle the windows remove
+    plan = jf.plan(of(1.2 * NU), nz=nz, t_end=0.5, samples=(0.3,), observe=(obs,),
+                   interface="continuous")
 
     def both(nu):
         sol = jf.simulate(of(nu), plan=plan)
