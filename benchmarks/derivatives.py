@@ -41,6 +41,9 @@ FINE_ROWS = ("t_stop wrt nu", "b(0.3 s), momentum, +-1.5-cell window, wrt nu",
 POINTS = 61
 H = 0.02
 SPEED = 0.0098  # m/s: db/dt of the default scene at 0.3 s (nz = 50..400 records), for the windows
+# the plain b (sample_b, the records) reconstructed from U, as when this report was made; the
+# default b of the momentum balance, pointwise, is in benchmarks/smoothed_derivatives.py
+RECONSTRUCTION = {"interface": "continuous"}
 
 
 def window_error(f, p0, half, degree):
@@ -72,7 +75,7 @@ def cases(nodes=False):
         return f, math.radians(26.0), math.radians(0.1), 4, plan.dt
 
     def b_at(nz):  # b(0.3 s) over +-1.5 cells of its travel
-        plan = jf.plan(constant(6e-5), nz=nz, t_end=0.5, samples=(0.3,))
+        plan = jf.plan(constant(6e-5), nz=nz, t_end=0.5, samples=(0.3,), **RECONSTRUCTION)
         f = lambda nu: jf.simulate(constant(nu), plan=plan).sample_b[0]  # noqa: E731
         slope = abs(float(jax.grad(f)(5e-5)))
         return f, 5e-5, 1.5 * (H / nz) / slope, 3, H / nz
@@ -99,9 +102,10 @@ def cases(nodes=False):
             else:
                 obs = () if not window else (WindowedInterface(
                     times, "bw", half_width=3 * (H / nz) / SPEED, method=window),)
-            plan = jf.plan(constant(5.5e-5), nz=nz, t_end=0.7, samples=times, observe=obs)
+            plan = jf.plan(constant(5.5e-5), nz=nz, t_end=0.7, samples=times, observe=obs,
+                           **RECONSTRUCTION)
             data = np.asarray(jf.simulate(constant(4e-5), nz=400, t_end=0.7,
-                                          samples=times).sample_b)
+                                          samples=times, **RECONSTRUCTION).sample_b)
 
             def f(nu):
                 sol = jf.simulate(constant(nu), plan=plan)
@@ -112,7 +116,7 @@ def cases(nodes=False):
 
     def lowest(field, reconstructed=False):  # the Solution's (momentum), or of the records
         def build(nz):
-            plan = jf.plan(constant(5.5e-5), nz=nz, t_end=1.0)
+            plan = jf.plan(constant(5.5e-5), nz=nz, t_end=1.0, **RECONSTRUCTION)
 
             def f(nu):
                 sol = jf.simulate(constant(nu), plan=plan)
@@ -163,13 +167,14 @@ def near_stop(sizes=SIZES, reference_nz=1600, cells=1.5):
     t_stop = float(jf.simulate(scene, nz=reference_nz, t_end=1.0).t_stop)
     times = np.linspace(0.98, 0.999, 39) * t_stop
     dense = np.linspace(0.95, 1.0, 400) * t_stop
-    b_dense = jf.simulate(scene, nz=reference_nz, t_end=1.0, samples=tuple(dense)).sample_b
+    b_dense = jf.simulate(scene, nz=reference_nz, t_end=1.0, samples=tuple(dense),
+                          **RECONSTRUCTION).sample_b
     speed = np.abs(np.interp(times, dense, np.gradient(np.asarray(b_dense), dense)))
 
     def both(nz):
         obs = WindowedInterface(tuple(times), "bw", half_width=tuple(cells * (H / nz) / speed))
         sol = jf.simulate(scene, plan=jf.plan(scene, nz=nz, t_end=1.0, samples=tuple(times),
-                                              observe=(obs,)))
+                                              observe=(obs,), **RECONSTRUCTION))
         return np.asarray(sol.sample_b), np.asarray(sol.observed["bw"])
 
     _, reference = both(reference_nz)

@@ -183,7 +183,8 @@ def report(rows, conv, laws, seconds):
         "",
         "## Agreement",
         "",
-        "Projection scheme (section 4.2, eq. 32 reconstruction) and moving-interface scheme "
+        "Projection scheme (section 4.2; b of the momentum balance of each step, the default "
+        "interface 'auto') and moving-interface scheme "
         "(section 4.1), both with 200 cells and default time steps, over θ ∈ {19, 22, 24}°, "
         "ν ∈ {1e-5, 5e-5, 1e-4} m²/s and the three initial profiles of section 3.2. rms(b) is "
         "taken over [0, 0.9 t_stop].",
