@@ -9,8 +9,8 @@ No estimate local in time cures it (:func:`jaxflow.observables.lowest_of_balance
 parameters does: :func:`smoothed` keeps the values of a function and replaces its derivative by
 the slope of the least-squares line through its values over a window of each parameter. The
 wiggle of the value (a fraction of a percent of t_c) then enters the derivative divided by the
-window, and it shrinks as the grid refines; the window's own bias is that of a symmetric
-difference, (w^2 / 6) f''' / f' relative for a half-width w.
+window, and it shrinks as the grid refines; the window's own bias is about (w^2 / 10) f''' / f'
+relative for a half-width w (equally spaced points; w^2 / 6 for the two ends alone).
 
 The cost is ``points`` runs per parameter, vmapped, for a derivative (forward or reverse mode,
 every parameter at once: the Jacobian does not depend on the direction asked for); the value
@@ -37,14 +37,15 @@ def smoothed(f, half_width=HALF_WIDTH, points=POINTS):
     arrays or a pytree of float arrays, traceable and vmappable (e.g. an output of
     ``jaxflow.simulate`` on a fixed plan). half_width: the window's half-width along each
     parameter, a float (relative: that fraction of |p_i|, which must then be nonzero) or a pytree
-    like p of positive absolute half-widths (the parameters' units); points: values per window,
-    equally spaced over [p_i - w_i, p_i + w_i] (>= 3).
+    like p of positive absolute half-widths (the parameters' units: an angle in radians wants
+    one, 5% of 26 deg being 1.3 deg); points: values per window, equally spaced over
+    [p_i - w_i, p_i + w_i] (>= 3).
 
-    Returns g with g(p) = f(p) and d g / d p_i = sum_k s_k f(p + s_k e_i) / sum_k s_k^2 (the slope
-    of the least-squares line through the window's values, s_k the offsets), which forward and
-    reverse mode both use (``jax.jvp``, ``jax.jacfwd``, ``jax.grad``); a second derivative is
-    that of this slope. The plan of a run inside f must hold every point of the window (a fixed
-    plan made at the largest viscosity of it).
+    Returns g with g(p) = f(p) and d g / d p_i = sum_k s_k f(p + s_k w_i e_i) / (w_i sum s_k^2),
+    s_k equally spaced over [-1, 1] (the slope of the least-squares line through the window's
+    values), which forward and reverse mode both use (``jax.jvp``, ``jax.jacfwd``,
+    ``jax.grad``); a second derivative is that of this slope. The plan of a run inside f must
+    hold every point of the window (a fixed plan made at the largest viscosity of it).
     """
     points = int(points)
     if points < 3:

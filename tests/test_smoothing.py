@@ -57,8 +57,9 @@ def test_forward_and_reverse_mode_and_jit_agree():
 
 def test_the_window_averages_the_wiggle_that_autodiff_follows():
     # The wiggle adds 2e-2 pi cos(.) ~ 0.06 to the cubic's slope 3 a^2 = 1.47 (4%) under AD; over
-    # +-35 periods the least-squares slope keeps the cubic's within its bias, 3 a^2 w^2 / 5 for
-    # a continuum of points (here 1.5e-3 relative), plus the wiggle's share, below 1e-3: 3e-3.
+    # +-35 periods the least-squares slope keeps the cubic's within its bias, f''' w^2 / 10 =
+    # 0.6 w^2 for a continuum of points (w = 0.035: 5e-4 relative), plus the wiggle's share,
+    # below 1e-3 relative: bound 3e-3.
     f = lambda a: wiggly({"a": a, "b": jnp.asarray(2.0)})["y"][0]  # noqa: E731
     exact = 3 * 0.7**2
     ad = float(jax.grad(f)(jnp.asarray(0.7)))
