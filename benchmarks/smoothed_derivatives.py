@@ -1,8 +1,9 @@
 """The lowest interface's derivatives smoothed over the parameter (issue 16): do they converge?
 
 t_c and b_min (the Solution's, from the momentum balance of every step) and b at 0.3 s (the
-pointwise sample) of the paper's default scene (22 deg, delta = 26 deg, h = 0.02 m, b0 =
-0.005 m, linear profile) with nu = 5e-5 m^2/s, on fixed-grid plans at nz = 50 .. 800, float64.
+pointwise sample of the momentum b, interface "auto") of the paper's default scene (22 deg,
+delta = 26 deg, h = 0.02 m, b0 = 0.005 m, linear profile) with nu = 5e-5 m^2/s, on fixed-grid
+plans at nz = 50 .. 800, float64.
 Their derivatives with respect to nu, by ``jax.grad`` (the discrete map's) and by
 :func:`jaxflow.smoothing.smoothed` (the least-squares slope over +-WIDTH of nu, POINTS values),
 are compared at EVAL points spread over nu +-4% with two references:
@@ -51,7 +52,7 @@ UNITS = {"t_c": "steps", "b_min": "cells", "b(0.3 s)": "cells"}
 def outputs(nz):
     """f(nu) -> (t_c, b_min, b(0.3 s)) on one plan valid over the whole window, and the plan."""
     plan = jf.plan(jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(
-        NU * (1 + HALF + WIDTH))), nz=nz, t_end=0.4, samples=(0.3,))
+        NU * (1 + HALF + WIDTH))), nz=nz, t_end=0.4, samples=(0.3,), interface="auto")
 
     def f(nu):
         sol = jf.simulate(jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(nu)),

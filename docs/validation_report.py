@@ -43,7 +43,7 @@ def agreement():
     rows, curves = [], {}
     for profile, theta, nu in itertools.product(PROFILES, SLOPES, NUS):
         s = scene(theta, nu, profile)
-        pr = jf.simulate(s, nz=200)
+        pr = jf.simulate(s, nz=200, interface="auto")
         mi = jf.simulate(s, scheme="moving-interface", nz=200)
         t_stop = float(pr.t_stop)
         rows.append({
@@ -63,7 +63,7 @@ def convergence():
     out = {}
     # projection, grid (dt ~ dZ^2 at courant 0.9)
     nzs = (50, 100, 200, 400, 800)
-    sols = {n: jf.simulate(base, nz=n) for n in nzs}
+    sols = {n: jf.simulate(base, nz=n, interface="auto") for n in nzs}
     tm = 0.9 * float(sols[800].t_stop)
     db = [rms(sols[n], sols[2 * n], tm) for n in nzs[:-1]]
     dts = [abs(float(sols[n].t_stop) - float(sols[2 * n].t_stop)) for n in nzs[:-1]]
@@ -72,7 +72,7 @@ def convergence():
                               "order_t_stop": order(nzs[1:-1], dts[1:])}
     # projection, time step at fixed nz = 200
     cs = (0.9, 0.45, 0.225, 0.1125)
-    sols = {c: jf.simulate(base, nz=200, courant=c) for c in (*cs, 0.05625)}
+    sols = {c: jf.simulate(base, nz=200, courant=c, interface="auto") for c in (*cs, 0.05625)}
     db = [rms(sols[c], sols[c / 2], tm) for c in cs]
     dts = [abs(float(sols[c].t_stop) - float(sols[c / 2].t_stop)) for c in cs]
     out["projection_dt"] = {"courant": list(cs), "db": db, "dt_stop": dts,
@@ -107,7 +107,7 @@ def scale_laws():
         ell = nu * alpha1 / S
         tau = ell * ell / nu
         s = s.replace(b0=2 * ell, h=82 * ell)
-        sol = jf.simulate(s, plan=jf.plan(s, nz=82 * 40, t_end=30 * tau))
+        sol = jf.simulate(s, plan=jf.plan(s, nz=82 * 40, t_end=30 * tau, interface="auto"))
         t, b = np.asarray(sol.t), np.asarray(sol.b)
         w = (t > 10 * tau) & (t < 30 * tau)
         runs.append({"theta_deg": theta, "nu": nu, "x_t": nu * alpha1**2 / S**2,
@@ -183,8 +183,8 @@ def report(rows, conv, laws, seconds):
         "",
         "## Agreement",
         "",
-        "Projection scheme (section 4.2; b of the momentum balance of each step, the default "
-        "interface 'auto') and moving-interface scheme "
+        "Projection scheme (section 4.2; b of the momentum balance of each step, interface "
+        "'auto') and moving-interface scheme "
         "(section 4.1), both with 200 cells and default time steps, over θ ∈ {19, 22, 24}°, "
         "ν ∈ {1e-5, 5e-5, 1e-4} m²/s and the three initial profiles of section 3.2. rms(b) is "
         "taken over [0, 0.9 t_stop].",

@@ -54,9 +54,9 @@ MONOTONE_ULPS = 16
 F32_RMS_B, F32_MAX_B, F32_T_REL, F32_GRAD_REL = 1e-6, 1e-5, 1e-5, 1e-3
 ROUNDOFF = {"float32": 1.0, "float64": EPS["float64"] / EPS["float32"]}
 # Runs compared to rounding take the same interface in both dtypes, and the one these bounds were
-# measured on: the reconstruction from U. The default in float64 (interface "auto": the momentum
-# balance) divides M's change over a step by S dt, so its round-off is eps |M| / (S dt), 5e-15 m
-# at nz = 200, against 1e-18 m for the reconstruction; its float32 round-off is in
+# measured on: the reconstruction from U. The momentum balance (interface "auto" in float64)
+# divides M's change over a step by S dt, so its round-off is eps |M| / (S dt), 5e-15 m at
+# nz = 200, against 1e-18 m for the reconstruction; its float32 round-off is in
 # tests/test_derivatives.py.
 ROUNDING = {"interface": "continuous"}
 
@@ -488,7 +488,7 @@ def test_finest_grid(dtype, record_property):
     # Convergence continues to nz = 2000 (no round-off floor yet over 1.1e4 steps): the nz = 400
     # run is at least twice as close to it as the nz = 200 run (an order >= 1; measured ratio 4.2,
     # order ~2), and within half a cell of the nz = 400 grid (2.5e-5 m; measured 5.6e-6 m).
-    # The reconstruction (ROUNDING) in every run: the momentum b of the default, in float64, is
+    # The reconstruction (ROUNDING) in every run: the momentum b (interface "auto") is
     # closer at nz = 200 and 400 (7.0e-6 and 4.5e-6 m from nz = 2000) but converges at order 0.6
     # over this erosion phase, where b falls like sqrt(t) and a step's mean lags its end.
     t, b = np.asarray(sol.t, float), np.asarray(sol.b, float)

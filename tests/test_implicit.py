@@ -126,8 +126,7 @@ def test_implicit_gradients_match_central_differences():
     @jax.jit
     def scalars(nu, delta):
         sol = jf.simulate(base.replace(rheology=jf.ConstantViscosity(nu), delta=delta), plan=plan)
-        # b over the first half (over a run past the stop, the mean of b is h - M(0) / (S T))
-        return jnp.stack([jnp.mean(sol.b[:len(sol.b) // 2]), sol.t_stop, jnp.mean(sol.U[0])])
+        return jnp.stack([jnp.mean(sol.b), sol.t_stop, jnp.mean(sol.U[0])])
 
     @jax.jit
     def records(nu, delta):

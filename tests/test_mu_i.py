@@ -114,9 +114,7 @@ def mu_i_observables():
     def scalars(delta, mu2, theta):
         s = base.replace(delta=delta, theta=theta, rheology=jf.MuI(mu2=mu2))
         sol = jf.simulate(s, plan=plan)
-        # b over the first half (over a run past the stop, the mean of b is h - M(0) / (S T))
-        return jnp.stack([jnp.mean(sol.b[:len(sol.b) // 2]), sol.t_stop, sol.b_min,
-                          jnp.mean(sol.U[0])])
+        return jnp.stack([jnp.mean(sol.b), sol.t_stop, sol.b_min, jnp.mean(sol.U[0])])
 
     return scalars, (float(base.delta), base.rheology.mu2, float(base.theta))
 

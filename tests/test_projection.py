@@ -228,8 +228,8 @@ def test_float32_agrees_with_float64(record_property):
     # hundredth of a cell; 1e-5 relative in t_stop) sit an order above that estimate; measured:
     # about 1e-8 m and 1e-6.
     scene = viscous()
-    s64 = jf.simulate(scene, nz=200, interface="continuous")  # the same b in both (auto:
-    s32 = jf.simulate(scene, nz=200, dtype="float32", interface="continuous")  # by dtype)
+    s64 = jf.simulate(scene, nz=200, interface="continuous")  # the same b in both ("auto"
+    s32 = jf.simulate(scene, nz=200, dtype="float32", interface="continuous")  # is by dtype)
     assert s32.b.dtype == jnp.float32 and s32.U.dtype == jnp.float32
     db = rms_on(s64.t, s64.b, np.asarray(s32.t, float), np.asarray(s32.b, float),
                 0.9 * float(s64.t_stop))
@@ -255,10 +255,7 @@ def observables_of():
     @jax.jit
     def scalars(nu, delta):
         sol = jf.simulate(base.replace(rheology=jf.ConstantViscosity(nu), delta=delta), plan=plan)
-        # b over the first half: over a whole run past the stop its mean is h - M(0) / (S T) by
-        # the momentum balance (eq. 3 integrated), with no derivative in nu
-        return jnp.stack([jnp.mean(sol.b[:len(sol.b) // 2]), sol.t_stop, sol.b_min,
-                          sol.b[len(sol.b) // 3],
+        return jnp.stack([jnp.mean(sol.b), sol.t_stop, sol.b_min, sol.b[len(sol.b) // 3],
                           jnp.mean(sol.U[0])])
 
     return scalars, 5e-5, float(base.delta)
@@ -350,3 +347,19 @@ def test_a_data_file_too_large_is_refused_before_it_is_read(tmp_path):
         f.truncate(MAX_BYTES + 1)
     with pytest.raises(ValueError, match="more than a data file may hold"):
         read_text(big)
+
+
+def test_interface_auto_takes_the_momentum_balance_only_where_it_holds():
+    # interface = "auto": the momentum balance where S is one number (constant in depth and in
+    # time) and the dtype float64; the reconstruction otherwise. The default stays "continuous".
+    scene = jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(5e-5))
+    assert jf.plan(scene, nz=20).interface == "continuous"
+    assert jf.plan(scene, nz=20, interface="auto").interface == "momentum"
+    assert jf.plan(scene, nz=20, interface="auto", dtype="float32").interface == "continuous"
+    assert jf.plan(scene, nz=20, interface="auto", track_lowest=False).interface == "continuous"
+    walls = scene.replace(source=jf.Friction() + jf.SideWalls(mu_w=0.3, width=0.2))
+    assert jf.plan(walls, nz=20, interface="auto").interface == "continuous"
+    front = scene.replace(source=jf.Friction() + jf.FrontPassage(amplitude=0.125, decay=0.2))
+    assert jf.plan(front, nz=20, interface="auto").interface == "continuous"
+    mi = jf.plan(scene, nz=20, interface="auto", scheme="moving-interface")
+    assert mi.interface == "tracked"

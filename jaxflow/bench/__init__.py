@@ -187,8 +187,8 @@ def extrapolated_stop(n, dt, maxima, last, span):
 def forward(repeats, workdir):
     """JAX against C and NumPy: constant nu, nz = 200, theta = 22 deg, b every step, to t_stop."""
     scene = default_scene()
-    # b reconstructed from U (eq. 32) as the C and NumPy loops do, to compare them; the default
-    # b of the momentum balance reuses, after the run, the sums of U that every step hands out
+    # b reconstructed from U (eq. 32) as the C and NumPy loops do, to compare them; b of the
+    # momentum balance (interface "auto") reuses, after the run, the sums of U of every step
     plan = timegrid.plan(scene, nz=200, interface="continuous")
     run = jax.jit(lambda s: simulate(s, plan=plan))
     compile_s, sol = timed_first_call(lambda: run(scene))
