@@ -363,3 +363,17 @@ def test_interface_auto_takes_the_momentum_balance_only_where_it_holds():
     assert jf.plan(front, nz=20, interface="auto").interface == "continuous"
     mi = jf.plan(scene, nz=20, interface="auto", scheme="moving-interface")
     assert mi.interface == "tracked"
+
+
+def test_the_momentum_interface_is_h_from_the_stop_on():
+    # b of the momentum balance at a step's end is the mean of the two steps around it, so the
+    # step that holds the stop pulls it below h; from t_stop on the layer is at rest for good and
+    # b = h exactly, in the records and in samples (the reconstruction gives h there by itself).
+    scene = jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(5e-5))
+    sol = jf.simulate(scene, nz=50, interface="momentum", samples=(0.7, 0.9))
+    t, b, t_stop = np.asarray(sol.t), np.asarray(sol.b), float(sol.t_stop)
+    assert 0.7 < t_stop < 0.9
+    after = t >= t_stop
+    assert after.any() and np.all(b[after] == float(scene.h))
+    assert np.all(b[~after] < float(scene.h))
+    assert float(sol.sample_b[1]) == float(scene.h) and float(sol.sample_b[0]) < float(scene.h)

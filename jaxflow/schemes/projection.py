@@ -690,6 +690,7 @@ def _run(scene, plan):
                                valid=jnp.isfinite(t_stop) & (n >= n_tops - 1))
 
     dt = aux.dt
+    t_stop = stop(state, dt)
     # M = int U dZ after each step (M[0]: the initial state)
     M = scene.h * jnp.concatenate([jnp.mean(U0)[None], b[1].reshape(-1)]) if stepwise else None
     b = jnp.concatenate([scene.b0[None], b[0].reshape(-1)])  # the initial interface is exact
@@ -704,9 +705,11 @@ def _run(scene, plan):
             moved = jnp.clip(h + jnp.diff(M) / (jnp.where(S > 0.0, S, 1.0) * dt), -h, h)
             lows = jnp.where(S > 0.0, moved, b[1:])
             t_c, b_min = lowest_of_balance(lows, dt, span, fallback=reconstructed)
-            if plan.interface == "momentum":  # at the steps' ends: the mean of the two around
+            if plan.interface == "momentum":  # at the steps' ends: the mean of the two around,
+                # and h from the stop on (the mean of the step that holds the stop is below h)
                 b = jnp.clip(jnp.concatenate([scene.b0[None], 0.5 * (lows[:-1] + lows[1:]),
                                               b[-1:]]), 0.0, scene.h)
+                b = jnp.where(jnp.arange(b.shape[0], dtype=dtype) * dt >= t_stop, scene.h, b)
         else:
             t_c, b_min = reconstructed()
         every_b = b
@@ -750,6 +753,6 @@ def _run(scene, plan):
     for r in windows:  # the momentum means, from M of every step
         observed[r.field] = r.of_steps(M, dt, plan.t_end / plan.n_steps, scene)
     return Solution.build(
-        plan, t=t, b=b, t_stop=stop(state, dt), Z=aux.Z, U=None, lowest=(t_c, b_min),
+        plan, t=t, b=b, t_stop=t_stop, Z=aux.Z, U=None, lowest=(t_c, b_min),
         courant=2.0 * scene.rheology.viscosity_bound(scene) * dt / aux.dz**2, dt=dt,
         observed=observed)
