@@ -132,10 +132,11 @@ def build_parser():
                    help="largest (and first) step of the moving-interface scheme [s] (1e-4)")
     s.add_argument("--record-every", type=int, default=None,
                    help="record b every this many steps (preset: 1)")
-    s.add_argument("--interface", choices=INTERFACE_CHOICES, default="continuous",
-                   help="b reconstructed from U (continuous, the default: differentiable form of "
-                        "eq. 32) or of the momentum balance (momentum: a source constant in "
-                        "depth; auto: momentum where the source is one number, else continuous)")
+    s.add_argument("--interface", choices=INTERFACE_CHOICES, default="auto",
+                   help="b of the momentum balance (momentum: a source constant in depth; auto, "
+                        "the default: momentum where the source is one number and the dtype "
+                        "float64, else continuous) or reconstructed from U (continuous: "
+                        "differentiable form of eq. 32; eq32; eq31)")
     for term in OPTIONAL_TERMS:  # the source terms beyond eq. (14), from their metadata
         for p in term.parameters:
             s.add_argument(p.flag, type=float, default=p.default, metavar=p.name.upper(),

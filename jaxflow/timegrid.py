@@ -120,7 +120,7 @@ class Plan:
     the U(Z) profiles; dtype: "float64" or "float32"; courant: 2 nu_max dt / dZ^2 at the planned
     viscosity bound (projection), or the CFL number of eq. (25) (moving-interface); interface:
     "momentum": b of the momentum balance dM/dt = -S (h - b) over each step (projection scheme,
-    a source constant in depth, track_lowest), within a cell of the fine-grid b up to the stop
+    a source constant in depth), within a cell of the fine-grid b up to the stop
     where the reconstruction from U is 3-4 cells off (``docs/derivatives.md``; in float32 its
     round-off, M's change over a step divided by S dt, is 0.002 cell at nz = 50, 0.06 at 200),
     or a reconstruction of b from U, "continuous" (differentiable form of eq. 32), "eq32" or
@@ -244,7 +244,7 @@ def check_plan(scene, plan):
 
 @x64
 def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapshots=None,
-         courant=None, record_every=None, dtype=None, interface="continuous", dt_max=DT0,
+         courant=None, record_every=None, dtype=None, interface="auto", dt_max=DT0,
          stepping=None, samples=(), adaptive=False, track_lowest=True, observe=()) -> Plan:
     """Fix the scheme, grid and time steps for a concrete, validated scene.
 
@@ -258,9 +258,8 @@ def plan(scene, *, scheme="auto", preset="default", nz=None, t_end=None, snapsho
     courant: 2 nu_max dt/dZ^2, in (0, 1] for explicit steps (eq. 30), up to 1e6 for implicit ones;
     record_every: record b every this many steps; stepping: "explicit" or "implicit" (projection
     scheme, constant viscosity);
-    dtype: "float64" or "float32"; interface: "continuous" (the default), "eq32", "eq31",
-    "momentum" or "auto" (momentum where it applies, see :class:`Plan`; not yet the default: a
-    campaign with interface_window = 0 fits the reconstruction's b);
+    dtype: "float64" or "float32"; interface: "auto" (the default: "momentum" where it applies,
+    else "continuous", see :class:`Plan`), "momentum", "continuous", "eq32" or "eq31";
     dt_max: largest time step of the moving-interface scheme [s] (its first step, section 4.1);
     adaptive, track_lowest: see :class:`Plan` (projection scheme); observe: further
     observations (:class:`~jaxflow.observables.AtTimes`), their times within [0, t_end]; the

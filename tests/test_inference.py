@@ -57,8 +57,11 @@ def write_twin(folder, sigma):
     manifest = ['[dataset]\nname = "tiny twin"\nsource = "SYNTHETIC: tests/test_inference.py"\n'
                 'synthetic = true\n[scene]\nh = 0.02\nb0 = 0.005\n']
     for theta in (20.0, 23.0):
+        # the reconstruction's b, which a campaign with interface_window = 0 fits (simulate's
+        # default, the momentum b, differs from it by the grid's error: chi2/dof 35 at nz = 10)
         sol = simulate(Scene.from_degrees(theta, TRUTH["delta_deg"],
-                                          rheology=ConstantViscosity(TRUTH["nu"])), nz=NZ)
+                                          rheology=ConstantViscosity(TRUTH["nu"])), nz=NZ,
+                       interface="continuous")
         t = np.linspace(0.1, 0.8, 6) * float(sol.t_stop)
         b = np.interp(t, np.asarray(sol.t), np.asarray(sol.b)) + SIGMA * (-1.0) ** np.arange(6)
         (folder / f"b{theta:g}.csv").write_text(

@@ -330,7 +330,7 @@ def test_memory_of_many_interface_samples_does_not_scale_with_the_grid():
     scene = jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(5e-5))
     times = tuple(np.linspace(0.0, 0.7, 20_000))
     plan = jf.plan(scene, nz=200, t_end=0.75, snapshots=(), samples=times, record_every=64,
-                   track_lowest=False)
+                   track_lowest=False, interface="continuous")
     compiled = projection.solve.lower(scene, plan).compile()
     assert compiled.memory_analysis().temp_size_in_bytes < 2 * 20_000 * 200 * 8 / 2
     sol = jf.simulate(scene, plan=plan)
@@ -350,13 +350,14 @@ def test_a_data_file_too_large_is_refused_before_it_is_read(tmp_path):
 
 
 def test_interface_auto_takes_the_momentum_balance_only_where_it_holds():
-    # interface = "auto": the momentum balance where S is one number (constant in depth and in
-    # time) and the dtype float64; the reconstruction otherwise. The default stays "continuous".
+    # interface = "auto", the default: the momentum balance where S is one number (constant in
+    # depth and in time) and the dtype float64, with or without b of every step (track_lowest);
+    # the reconstruction otherwise
     scene = jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(5e-5))
-    assert jf.plan(scene, nz=20).interface == "continuous"
-    assert jf.plan(scene, nz=20, interface="auto").interface == "momentum"
+    assert jf.plan(scene, nz=20).interface == "momentum"
+    assert jf.plan(scene, nz=20, interface="continuous").interface == "continuous"
     assert jf.plan(scene, nz=20, interface="auto", dtype="float32").interface == "continuous"
-    assert jf.plan(scene, nz=20, interface="auto", track_lowest=False).interface == "continuous"
+    assert jf.plan(scene, nz=20, track_lowest=False).interface == "momentum"
     walls = scene.replace(source=jf.Friction() + jf.SideWalls(mu_w=0.3, width=0.2))
     assert jf.plan(walls, nz=20, interface="auto").interface == "continuous"
     front = scene.replace(source=jf.Friction() + jf.FrontPassage(amplitude=0.125, decay=0.2))
@@ -377,3 +378,20 @@ def test_the_momentum_interface_is_h_from_the_stop_on():
     assert after.any() and np.all(b[after] == float(scene.h))
     assert np.all(b[~after] < float(scene.h))
     assert float(sol.sample_b[1]) == float(scene.h) and float(sol.sample_b[0]) < float(scene.h)
+
+
+def test_the_momentum_interface_needs_no_record_of_every_step():
+    # The momentum b comes from M after every step, which the blocks hand out whether or not
+    # they also reconstruct b at every step (track_lowest, for t_c and b_min): a calibration's
+    # plan (track_lowest = False) samples the same b. Same nz and record_every, so the same
+    # blocks and steps: equal to round-off in the order of the sums (1e-15 m, 5e-14 of h).
+    scene = jf.Scene.from_degrees(22.0, 26.0, rheology=jf.ConstantViscosity(5e-5))
+    times = (0.0, 0.05, 0.3, 0.61, 0.9)
+    runs = [jf.simulate(scene, nz=50, samples=times, track_lowest=lowest)
+            for lowest in (True, False)]
+    assert [r.plan.interface for r in runs] == ["momentum", "momentum"]
+    assert runs[0].plan.dt == runs[1].plan.dt
+    np.testing.assert_allclose(np.asarray(runs[1].sample_b), np.asarray(runs[0].sample_b),
+                               rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(runs[1].b), np.asarray(runs[0].b), rtol=0, atol=1e-15)
+    assert float(runs[1].sample_b[-1]) == float(scene.h)  # past the stop

@@ -60,6 +60,8 @@ def make(name, seed, rheology, scheme, nz, dt_max, truth, out=HERE, noise=True):
     for theta in SLOPES:
         scene = jf.Scene.from_degrees(theta, 26.0, rheology=rheology)
         extra = {"dt_max": dt_max} if dt_max else {}
+        if scheme == "projection":  # b reconstructed from U, as the committed files were made
+            extra["interface"] = "continuous"
         first = jf.simulate(scene, scheme=scheme, nz=nz, **extra)
         t_stop = float(first.t_stop)
         times = tuple(round(f * t_stop, 2) for f in (0.2, 0.5))

@@ -213,9 +213,14 @@ class Misfit:
                                             half_width=self._window_widths(interface,
                                                                            sample_times),
                                             method=method),)
+        # b at the data times (interface_window = 0) is the reconstruction's: the pointwise
+        # momentum b (simulate's default) is rougher in the parameters on coarse grids (at
+        # nz = 10 a start of the tiny twin of tests/test_inference.py stopped at misfit 1534
+        # with |grad| 470; with the reconstruction, or windows, all three starts find the one
+        # minimum)
         plan = timegrid.plan(planning, nz=c.nz, t_end=t_end, snapshots=tuple(snap_times),
                              samples=() if window else tuple(sample_times), courant=c.courant,
-                             record_every=every, stepping=c.stepping,
+                             record_every=every, stepping=c.stepping, interface="continuous",
                              adaptive=self.adaptive, track_lowest=False, observe=window)
         plan = dataclasses.replace(plan, adjoint=self.adjoint)
         if not self.economical:  # the same steps, continued to the stopping bound, all recorded

@@ -57,7 +57,10 @@ holds the second step or, stored, at the end. The lowest interface (t_c, b_min) 
 momentum balance of every step instead, where the source is constant in depth: b_k = h + (M^{k+1}
 - M^k) / (S dt), M the sum of U dZ, exact for this scheme and smooth through the bed contact
 (:func:`jaxflow.observables.lowest_of_balance`, fitted over :func:`stop_span` steps once after
-the scan).
+the scan). With ``plan.interface = "momentum"`` (what "auto", the default, resolves to where the
+source is one number, in float64) the recorded and sampled b are those of the balance too: b at a
+step's end the mean of the two steps around it, linear between step ends, h from the stop on;
+M of every step is handed out of the blocks whether or not b of every step is (track_lowest).
 
 The driver: the steps are grouped in blocks of ``plan.block`` steps, a ``lax.scan`` over blocks of
 a ``lax.scan`` over steps. A block where an observable is needed within it (b recorded inside the
@@ -164,9 +167,9 @@ def make_plan(scene, s):
     interface = s.interface
     if interface == "auto":  # the momentum balance where S is one number, in float64
         source = scene.source
-        balance = s.track_lowest and not (source.depth_dependent or source.time_dependent)
+        balance = not (source.depth_dependent or source.time_dependent)
         interface = "momentum" if balance and s.dtype == "float64" else "continuous"
-    _check_momentum_interface(interface, scene, s.track_lowest)
+    _check_momentum_interface(interface, scene)
     if s.stepping == "implicit" and not scene.rheology.uniform:
         raise ValueError(f"stepping = 'implicit' supports rheology 'constant' only; got "
                          f"'{scene.rheology.name}' (use stepping = 'explicit')")
@@ -409,12 +412,11 @@ def _needed_steps(times, dt, n_last):
     return jnp.concatenate([lo, lo + 1]), lo
 
 
-def _check_momentum_interface(interface, scene, track_lowest):
+def _check_momentum_interface(interface, scene):
     """interface = 'momentum' needs the balance dM/dt = -S (h - b) of every step."""
-    if interface == "momentum" and (scene.source.depth_dependent or not track_lowest):
-        raise ValueError("interface = 'momentum' needs a source constant in depth and "
-                         "track_lowest = True (the balance dM/dt = -S (h - b) of every step); "
-                         f"got source {scene.source!r:.80}, track_lowest = {track_lowest}; "
+    if interface == "momentum" and scene.source.depth_dependent:
+        raise ValueError("interface = 'momentum' needs a source constant in depth (the balance "
+                         f"dM/dt = -S (h - b) of every step); got source {scene.source!r:.80}; "
                          "valid here: interface = 'continuous', 'eq32' or 'eq31'")
 
 
@@ -436,8 +438,9 @@ def _run(scene, plan):
         raise ValueError("WindowedInterface: method = 'momentum' needs a source constant in "
                          "depth (the balance dM/dt = -S (h - b)); use method = 'profile'")
     balance = plan.track_lowest and not scene.source.depth_dependent
-    _check_momentum_interface(plan.interface, scene, plan.track_lowest)  # a plan made elsewhere
-    stepwise = balance or bool(windows)
+    _check_momentum_interface(plan.interface, scene)  # a plan made elsewhere
+    momentum = plan.interface == "momentum"
+    stepwise = balance or momentum or bool(windows)
     # interface "momentum": the records are b of the balance; U is reconstructed as "continuous"
     interface = BATCHED_INTERFACES.get(plan.interface, BATCHED_INTERFACES["continuous"])
     steps, quiet_steps = _block_steps(
@@ -694,28 +697,32 @@ def _run(scene, plan):
     # M = int U dZ after each step (M[0]: the initial state)
     M = scene.h * jnp.concatenate([jnp.mean(U0)[None], b[1].reshape(-1)]) if stepwise else None
     b = jnp.concatenate([scene.b0[None], b[0].reshape(-1)])  # the initial interface is exact
-    if plan.track_lowest:  # b of every step: the lowest of them, then the records
-        def reconstructed():
-            return lowest_interface(jnp.arange(b.shape[0], dtype=dtype) * dt, b)
-        if balance:  # b_k = h + (M^{k+1} - M^k) / (S(t^k) dt); b of the step where S <= 0
-            h = scene.h
-            mean_U = M[1:] / h
-            S = jnp.broadcast_to(_source_now(scene, aux, jnp.arange(M.shape[0] - 1) * dt),
-                                 mean_U.shape)
-            moved = jnp.clip(h + jnp.diff(M) / (jnp.where(S > 0.0, S, 1.0) * dt), -h, h)
-            lows = jnp.where(S > 0.0, moved, b[1:])
-            t_c, b_min = lowest_of_balance(lows, dt, span, fallback=reconstructed)
-            if plan.interface == "momentum":  # at the steps' ends: the mean of the two around,
-                # and h from the stop on (the mean of the step that holds the stop is below h)
-                b = jnp.clip(jnp.concatenate([scene.b0[None], 0.5 * (lows[:-1] + lows[1:]),
-                                              b[-1:]]), 0.0, scene.h)
-                b = jnp.where(jnp.arange(b.shape[0], dtype=dtype) * dt >= t_stop, scene.h, b)
-        else:
-            t_c, b_min = reconstructed()
-        every_b = b
-        b = b[::every]
     t = jnp.arange(plan.n_records + 1, dtype=dtype) * (dt * every)
-    if not plan.track_lowest:
+    steps_t = jnp.arange(plan.n_steps + 1, dtype=dtype) * dt
+    if balance or momentum:  # b_k = h + (M^{k+1} - M^k) / (S(t^k) dt); b of the step where S <= 0
+        h = scene.h
+        # b of each step where the balance is empty: that of the step (every step recorded), or
+        # the records interpolated to it
+        b_steps = b[1:] if plan.track_lowest else jnp.interp(steps_t[1:], t, b)
+        S = jnp.broadcast_to(_source_now(scene, aux, jnp.arange(M.shape[0] - 1) * dt),
+                             b_steps.shape)
+        moved = jnp.clip(h + jnp.diff(M) / (jnp.where(S > 0.0, S, 1.0) * dt), -h, h)
+        lows = jnp.where(S > 0.0, moved, b_steps)
+    every_b = b
+    if momentum:  # at the steps' ends: the mean of the two around, and h from the stop on (the
+        # mean of the step that holds the stop is below h)
+        every_b = jnp.clip(jnp.concatenate([scene.b0[None], 0.5 * (lows[:-1] + lows[1:]),
+                                            b[-1:]]), 0.0, scene.h)
+        every_b = jnp.where(steps_t >= t_stop, scene.h, every_b)
+    if plan.track_lowest:  # b of every step: the lowest of them, then the records
+        if balance:
+            t_c, b_min = lowest_of_balance(
+                lows, dt, span, fallback=lambda: lowest_interface(steps_t, b))
+        else:
+            t_c, b_min = lowest_interface(steps_t, b)
+        b = every_b[::every]
+    else:
+        b = every_b[::every] if momentum else b
         t_c, b_min = lowest_interface(t, b)
     initial = Block(U=U0[None], C0=jnp.ones(1, dtype), b=scene.b0[None],
                     locate=None)  # the initial interface is exact
@@ -744,8 +751,7 @@ def _run(scene, plan):
         v = masked(need == 0, jnp.broadcast_to(r.of_block(initial), buf.shape), buf)
         w = w.reshape((-1,) + (1,) * (v.ndim - 1))
         observed[r.field] = r.combine((1.0 - w) * v[:n] + w * v[n:], scene)
-    if plan.interface == "momentum":  # b at given times as the records: linear between steps
-        steps_t = jnp.arange(every_b.shape[0], dtype=dtype) * dt
+    if momentum:  # b at given times as the records: linear between steps
         for field, times in (("snapshot_b", plan.snapshot_times),
                              ("sample_b", plan.sample_times)):
             if field in observed:
