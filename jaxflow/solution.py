@@ -136,5 +136,6 @@ class Solution:
                 "t_end": self.plan.t_end, "record_every": self.plan.record_every,
                 "courant": float(self.courant), "dtype": self.plan.dtype,
                 "stepping": self.plan.stepping,
+                "interface": self.plan.interface,  # the rule b came from ("auto" resolved)
             },
         }

@@ -126,6 +126,8 @@ def test_options_that_do_not_apply_and_a_layer_that_never_stops_are_said(tmp_pat
     assert len(err) == 1 and "never stops" in err[0] and "--t-end" in err[0]
     record = json.loads(out.read_text())
     assert record["numerics"]["t_end"] == 10.0 and record["t_stop"] is None
+    # the rule b came from, "auto" resolved: S is one number here (S < 0: b of the steps)
+    assert record["numerics"]["interface"] == "momentum"
     assert len(record["t"]) <= 20_001 and out.stat().st_size < 2e6
 
 
